@@ -1,0 +1,1 @@
+"""Built-in constraint sets: box limits (closed form) and convex sets (cvxpy + batched fast path)."""
