@@ -82,10 +82,11 @@ class TermInfo:
     def bind(self, ctx: BuildContext, params: dict[str, Any], where: str) -> Callable[..., Any]:
         """Validate ``params`` and return a ready term: ``traj -> (B,)`` or a ConstraintSet."""
         values = dict(self.validate(params, where))
-        if self.kind == "constraint":
-            return self.obj(ctx, **values)
-        if self.is_class:
-            return self.obj(ctx, **values)
+        if self.kind == "constraint" or self.is_class:
+            try:
+                return self.obj(ctx, **values)
+            except DmpcError as exc:
+                raise DmpcError(f"{where}: {exc}") from None
         fn = self.obj
 
         def term(traj: Any) -> Any:
