@@ -24,7 +24,7 @@ class MechPowerL1:
     """Penalizes mechanical energy (minus sum_t sum_j |torque_j,t * qdot_j,t| * dt); returns (B,).
 
     The torque is read from ``torque_field`` when one is given. Otherwise it is modeled from the
-    action by a PD loop: torque = kp * strength * (nominal + action_t - q_t) - kd * qdot_t, clipped
+    action by a PD loop: torque = kp * strength * (nominal + action_scale * action_t - q_t) - kd * qdot_t, clipped
     to +-``torque_limit`` when that is set. ``kp``, ``kd``, ``strength``, ``nominal`` and
     ``torque_limit`` are one number or one value per selected joint; the action and torque fields
     are matched to the selected joints by element name (or by position when they declare none).
@@ -46,6 +46,7 @@ class MechPowerL1:
         kd: float | list[float] = 1.0,
         strength: float | list[float] = 1.0,
         nominal: float | list[float] = 0.0,
+        action_scale: float = 1.0,
         torque_limit: float | list[float] | None = None,
         smooth: float = 0.0,
     ) -> None:
@@ -66,6 +67,7 @@ class MechPowerL1:
         self.kp = Constant([a * b for a, b in zip(kp_v, st_v, strict=True)])
         self.kd = Constant(all_non_negative(per_element(kd, n, term=t, param="kd"), term=t, param="kd"))
         self.nominal = Constant(per_element(nominal, n, term=t, param="nominal"))
+        self.action_scale = positive(action_scale, term=t, param="action_scale")
         self.limit: Constant | None = None
         if torque_limit is not None:
             lim = per_element(torque_limit, n, term=t, param="torque_limit")
@@ -81,7 +83,7 @@ class MechPowerL1:
         q = self.q.read(traj)
         qd = self.qdot.read(traj)
         a = self.action.read(traj)
-        tau = self.kp.like(q) * (self.nominal.like(q) + a - q) - self.kd.like(q) * qd
+        tau = self.kp.like(q) * (self.nominal.like(q) + self.action_scale * a - q) - self.kd.like(q) * qd
         if self.limit is not None:
             lim = self.limit.like(q)
             tau = torch.maximum(torch.minimum(tau, lim), -lim)
