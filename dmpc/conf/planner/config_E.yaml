@@ -1,0 +1,7 @@
+# Deployment config E (the default): replan margin 3, 7 of 10 steps cached, refresh on command change.
+defaults:
+  - ddpm
+  - _self_
+replan_margin: 3
+cache_skip: 7
+cache_refresh: true

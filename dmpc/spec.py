@@ -1,0 +1,119 @@
+"""Pydantic models of a task: what the YAML may say, with unknown keys refused.
+
+A task is composed by Hydra (see :mod:`dmpc.config`) and then validated here. Every error
+names the YAML key path, e.g. ``planner.n_candidates: Input should be greater than 0``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from dmpc.errors import DmpcError
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PlannerSpec(_Strict):
+    """Sampler and MPC-runtime settings (the knobs of docs/runtime.md)."""
+
+    horizon: int = Field(11, ge=1, description="H: planned steps after the current one (trajectory length H+1)")
+    n_candidates: int = Field(16, ge=1, description="N: candidates sampled per plan, ranked by reward")
+    scheduler: Literal["ddpm", "ddim"] = "ddpm"
+    steps: int = Field(10, ge=1, description="K: denoising steps (DDIM: inference steps)")
+    guidance: bool = True
+    guidance_scale: float = Field(1.0, ge=0.0, description="lambda in tau += lambda * Sigma_k * grad R")
+    projection: bool = True
+    replan_margin: int = Field(3, ge=0, description="D: actions executed from the old plan while replanning")
+    cache_skip: int = Field(7, ge=0, description="m: denoising steps skipped by the warm start")
+    cache_refresh: bool = Field(True, description="plan from noise again on a command change")
+    refresh_every: int = Field(0, ge=0, description="also plan from noise every this many plans (0: never)")
+    device: str = Field("auto", description="'auto', 'cpu', 'cuda' or 'cuda:N'")
+
+    @model_validator(mode="after")
+    def _check(self) -> PlannerSpec:
+        if self.cache_skip >= self.steps:
+            raise ValueError(f"cache_skip (m={self.cache_skip}) must be smaller than steps (K={self.steps})")
+        if self.replan_margin > self.horizon:
+            raise ValueError(f"replan_margin (D={self.replan_margin}) exceeds horizon (H={self.horizon})")
+        return self
+
+
+class RewardSpec(_Strict):
+    """One weighted reward term: ``term`` names a registered reward, ``params`` its arguments."""
+
+    term: str
+    weight: float = 1.0
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class ConstraintSpec(_Strict):
+    """One constraint set: ``type`` names a registered constraint, ``params`` its arguments."""
+
+    type: str
+    enabled: bool = True
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class RunSpec(_Strict):
+    """Closed-loop evaluation settings used by `dmpc run`."""
+
+    episodes: int = Field(1, ge=1)
+    seconds: float = Field(20.0, gt=0)
+    num_envs: int = Field(1, ge=1, description="parallel envs planned in one batch")
+    output_dir: str | None = None
+    video: bool = False
+    live: bool = True
+
+
+class TaskSpec(_Strict):
+    """A whole task: checkpoint, planner, rewards, constraints, plugins, seed, env and run settings."""
+
+    name: str = "task"
+    description: str = ""
+    robot: str = "go2"
+    checkpoint: str | None = None
+    seed: int = 0
+    plugins: list[str] = Field(default_factory=list)
+    planner: PlannerSpec = Field(default_factory=PlannerSpec)
+    rewards: dict[str, RewardSpec] = Field(default_factory=dict)
+    constraints: dict[str, ConstraintSpec] = Field(default_factory=dict)
+    env: dict[str, Any] = Field(default_factory=dict, description="robot env config, checked by the robot")
+    run: RunSpec = Field(default_factory=RunSpec)
+
+
+def parse_task(data: dict[str, Any], source: str = "task") -> TaskSpec:
+    """Validate a plain dict as a task; a failure is a one-line DmpcError naming the key path."""
+    try:
+        return TaskSpec.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            parent = err["loc"][:-1]
+            model: type[BaseModel] = _model_at(parent)
+            valid = ", ".join(model.model_fields)
+            msg = f"unknown key; valid: {valid}"
+        more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
+        raise DmpcError(f"{source}: {loc}: {msg}{more}") from None
+
+
+def _model_at(path: tuple[Any, ...]) -> type[BaseModel]:
+    """The pydantic model that validates the mapping at ``path`` (for listing valid keys)."""
+    model: type[BaseModel] = TaskSpec
+    i = 0
+    while i < len(path):
+        key = path[i]
+        ann = model.model_fields[str(key)].annotation if str(key) in model.model_fields else None
+        if ann in (PlannerSpec, RunSpec):
+            model = ann
+        elif str(key) == "rewards":
+            model, i = RewardSpec, i + 1
+        elif str(key) == "constraints":
+            model, i = ConstraintSpec, i + 1
+        i += 1
+    return model

@@ -1,0 +1,122 @@
+"""Task composition (Hydra), validation (pydantic) and objective building, on the shipped tasks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from dmpc.config import compose_task
+from dmpc.errors import DmpcError
+from dmpc.task import load_task, resolve_layout
+
+TASKS = sorted((Path(__file__).resolve().parent.parent / "tasks").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", TASKS, ids=[p.stem for p in TASKS])
+def test_every_shipped_task_loads_and_builds(path: Path) -> None:
+    task = load_task(path)
+    layout, dt = resolve_layout(task.spec)
+    objective = task.build_objective(layout, task.spec.planner.horizon + 1, dt)
+    assert task.spec.rewards, "a task without a reward plans nothing"
+    assert objective.reward is not None
+
+
+def test_overrides_and_planner_group(repo: Path) -> None:
+    task = load_task(repo / "tasks/energy.yaml", ["rewards.energy.weight=0.5", "planner=config_A", "seed=3"])
+    assert task.spec.rewards["energy"].weight == 0.5
+    assert task.spec.planner.replan_margin == 0 and task.spec.planner.cache_skip == 0
+    assert task.spec.seed == 3
+    # composed from walk: the tracking term and the joint box come along
+    assert "tracking" in task.spec.rewards and "joint_limits" in task.spec.constraints
+
+
+def test_baseline_is_one_override(repo: Path) -> None:
+    p = load_task(repo / "tasks/walk.yaml", ["planner=baseline"]).spec.planner
+    assert (p.n_candidates, p.guidance, p.projection) == (1, False, False)
+
+
+def _err(path: Path, overrides: list[str] | None = None) -> str:
+    with pytest.raises(DmpcError) as info:
+        task = load_task(path, overrides or [])
+        layout, dt = resolve_layout(task.spec)
+        task.build_objective(layout, task.spec.planner.horizon + 1, dt)
+    msg = str(info.value)
+    assert "\n" not in msg, "errors are one line"
+    return msg
+
+
+def test_unknown_top_level_key_lists_valid_keys(repo: Path) -> None:
+    msg = _err(repo / "tasks/walk.yaml", ["+planer.horizon=3"])
+    assert "planer" in msg and "valid:" in msg and "planner" in msg
+
+
+def test_unknown_planner_key(repo: Path) -> None:
+    msg = _err(repo / "tasks/walk.yaml", ["+planner.horizn=3"])
+    assert "planner.horizn" in msg and "horizon" in msg
+
+
+def test_wrong_type_names_the_key(repo: Path) -> None:
+    msg = _err(repo / "tasks/walk.yaml", ["planner.n_candidates=many"])
+    assert "planner.n_candidates" in msg
+
+
+def test_unknown_term_has_did_you_mean(repo: Path) -> None:
+    msg = _err(repo / "tasks/walk.yaml", ["rewards.tracking.term=velocity_traking_exp"])
+    assert "rewards.tracking.term" in msg and "did you mean 'velocity_tracking_exp'" in msg
+
+
+def test_unknown_param_names_the_key_path(repo: Path) -> None:
+    msg = _err(repo / "tasks/walk.yaml", ["+rewards.tracking.params.sigmaa=1"])
+    assert "rewards.tracking.params.sigmaa" in msg and "sigma" in msg
+
+
+def test_param_wrong_type(repo: Path) -> None:
+    msg = _err(repo / "tasks/walk.yaml", ["rewards.tracking.params.sigma=wide"])
+    assert "rewards.tracking.params.sigma" in msg
+
+
+def test_joint_name_not_in_layout(repo: Path) -> None:
+    msg = _err(repo / "tasks/joint_position_neg.yaml", ["rewards.rear_calf.params.elements=[RR_calf,RL_calff]"])
+    assert "RL_calff" in msg and "RL_calf" in msg
+
+
+def test_field_not_in_layout(repo: Path) -> None:
+    msg = _err(repo / "tasks/joint_position_neg.yaml", ["constraints.rear_calf_box.params.field=qq"])
+    assert "qq" in msg
+
+
+def test_box_low_above_high(repo: Path) -> None:
+    msg = _err(repo / "tasks/joint_position_neg.yaml", ["constraints.rear_calf_box.params.low=-1.0"])
+    assert "rear_calf_box" in msg or "low" in msg
+
+
+def test_infeasible_intersection_refused(repo: Path) -> None:
+    # two boxes on the same joints that do not overlap: each feasible alone, empty together
+    msg = _err(repo / "tasks/joint_position_neg.yaml",
+               ["+constraints.other.type=box", "+constraints.other.params.field=q",
+                "+constraints.other.params.elements=[RR_calf]", "+constraints.other.params.low=-1.2",
+                "+constraints.other.params.high=-1.0"])
+    assert "empty" in msg or "infeasible" in msg
+
+
+def test_missing_task_file() -> None:
+    with pytest.raises(DmpcError, match="task file not found: nowhere.yaml"):
+        compose_task("nowhere.yaml")
+
+
+def test_missing_snippet_is_one_line(tmp_path: Path) -> None:
+    (tmp_path / "t.yaml").write_text("defaults:\n  - base\n  - /rewards@rewards.x: no_such_snippet\n  - _self_\n")
+    msg = _err(tmp_path / "t.yaml")
+    assert "no_such_snippet" in msg
+
+
+def test_task_outside_the_repo_uses_packaged_base(tmp_path: Path) -> None:
+    (tmp_path / "rewards").mkdir()
+    (tmp_path / "rewards" / "mine.yaml").write_text("term: joint_vel_l2\nweight: 0.1\n")
+    (tmp_path / "tasks").mkdir()
+    (tmp_path / "tasks" / "t.yaml").write_text(
+        "defaults:\n  - base\n  - /rewards@rewards.mine: mine\n  - _self_\nname: mine\n")
+    task = load_task(tmp_path / "tasks" / "t.yaml")
+    assert task.spec.rewards["mine"].weight == 0.1
+    assert task.spec.planner.horizon == 11  # from the packaged base
