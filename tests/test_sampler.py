@@ -1,0 +1,324 @@
+"""DiffusionSampler (Algorithm 1) on the 2-D point mass with a tiny denoiser trained in the module fixture."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import pytest
+import torch
+
+from dmpc.constraints.base import ConstraintSet
+from dmpc.diffusion import DDIMScheduler, DDPMScheduler, Denoiser, DenoiserWrapper, MLPDenoiser, Normalizer, fit
+from dmpc.errors import DmpcError
+from dmpc.layout import Layout, Trajectory
+from dmpc.sampler import DiffusionSampler, NonFinitePlanError, PlanResult
+from dmpc.toy import DT, PointMass, generate_dataset, point_mass_layout
+
+H = 10
+K = 10
+GOAL = (1.0, 1.0)
+
+
+# -- local stand-ins for the composite reward and a constraint set ------------------------------
+@dataclass
+class _Result:
+    total: torch.Tensor
+    terms: dict[str, torch.Tensor]
+
+
+class GoalReward:
+    """Terms: goal = -|pos_{H-1} - goal|^2, effort = -0.01 * mean_t |force_t|^2; total = their sum."""
+
+    def __init__(self, goal: tuple[float, float] = GOAL) -> None:
+        self.goal = torch.tensor(goal)
+        self.calls: list[torch.Tensor | None] = []
+
+    def __call__(self, traj: Trajectory) -> _Result:
+        self.calls.append(traj.k)
+        pos = traj.get("pos")[:, -1]
+        goal = -(pos - self.goal.to(pos)).pow(2).sum(-1)
+        effort = -0.01 * traj.get("force").pow(2).sum(-1).mean(-1)
+        return _Result(goal + effort, {"goal": goal, "effort": effort})
+
+
+class ClampSet(ConstraintSet):
+    """lo <= tau[..., cols] <= hi at every step: the projection is a clamp."""
+
+    name = "clamp"
+
+    def __init__(self, cols: list[int], lo: float, hi: float) -> None:
+        self.cols, self.lo, self.hi = cols, lo, hi
+
+    def project(self, tau: torch.Tensor) -> torch.Tensor:
+        out = tau.clone()
+        out[..., self.cols] = tau[..., self.cols].clamp(self.lo, self.hi)
+        return out
+
+    def violation(self, tau: torch.Tensor) -> torch.Tensor:
+        x = tau[..., self.cols]
+        return torch.maximum(x - self.hi, self.lo - x).clamp_min(0.0).flatten(1).amax(-1)
+
+
+class CountCalls:
+    """Counts forward calls of a module through a hook."""
+
+    def __init__(self, module: torch.nn.Module) -> None:
+        self.n = 0
+        self.k: list[int] = []
+        self._h = module.register_forward_hook(self._hook)
+
+    def _hook(self, module: torch.nn.Module, args: tuple[torch.Tensor, ...], out: torch.Tensor) -> None:
+        self.n += 1
+        self.k.append(int(args[1][0]))
+
+    def close(self) -> None:
+        self._h.remove()
+
+
+@dataclass
+class Toy:
+    layout: Layout
+    data: torch.Tensor
+    wrapper: DenoiserWrapper
+    system: PointMass
+
+
+@pytest.fixture(scope="module")
+def toy() -> Iterator[Toy]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny matrices: one thread is fastest and does not fight other processes
+    torch.manual_seed(0)
+    layout = point_mass_layout()
+    data = generate_dataset(num_episodes=256, length=64, horizon=H, stride=2, seed=0)
+    wrapper = DenoiserWrapper(MLPDenoiser(H, layout.dim, hidden=128, depth=2), Normalizer.fit(data))
+    losses = fit(wrapper, DDPMScheduler(K), data, steps=800, batch_size=256, lr=3e-3,
+                 cond_idx=layout.indices("state"), generator=torch.Generator().manual_seed(0))
+    assert sum(losses[-50:]) / 50 < 0.5 * sum(losses[:50]) / 50
+    yield Toy(layout, data, wrapper, PointMass())
+    torch.set_num_threads(threads)
+
+
+def make(toy: Toy, scheduler: DDPMScheduler | DDIMScheduler | None = None, reward: object = None,
+         constraints: ConstraintSet | None = None, **kw: object) -> DiffusionSampler:
+    return DiffusionSampler(toy.wrapper, scheduler or DDPMScheduler(K), reward or GoalReward(), constraints,
+                            toy.layout, DT, **kw)  # type: ignore[arg-type]
+
+
+def s0_batch(toy: Toy, e: int, offset: int = 0) -> torch.Tensor:
+    return toy.data[offset:offset + 97 * e:97, 0, :4].clone()  # (E, 4), spread over episodes
+
+
+def gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+# -- quality of the prior and DDIM ---------------------------------------------------------------
+@pytest.mark.parametrize("scheduler", [DDPMScheduler(K), DDIMScheduler(K, 3)], ids=["ddpm10", "ddim3"])
+def test_samples_follow_the_dynamics(toy: Toy, scheduler: DDPMScheduler | DDIMScheduler) -> None:
+    res = make(toy, scheduler, n_candidates=32, guidance=False).plan(s0_batch(toy, 4), generator=gen(3))
+    assert res.steps == scheduler.num_inference_steps
+    sampled = toy.system.dynamics_residual(res.candidates.flatten(0, 1)).mean()
+    noise = toy.system.dynamics_residual(toy.wrapper.unnormalize(torch.randn(128, H, 6, generator=gen(4)))).mean()
+    assert torch.isfinite(res.candidates).all()
+    assert sampled < 0.1 * noise, (sampled, noise)
+
+
+# -- Algorithm 1, step by step -------------------------------------------------------------------
+def test_guidance_raises_the_reward(toy: Toy) -> None:
+    s0 = s0_batch(toy, 8)
+    plain = make(toy, n_candidates=64, guidance=False).plan(s0, generator=gen(1)).candidate_rewards.flatten()
+    guided = make(toy, n_candidates=64, guidance_scale=3.0).plan(s0, generator=gen(1)).candidate_rewards.flatten()
+    diff = guided - plain  # paired: the same seed gives each candidate the same initial noise
+    se = float(diff.std()) / math.sqrt(diff.numel())
+    assert float(diff.mean()) > 8 * se, (guided.mean(), plain.mean(), se)
+    assert float((diff > 0).float().mean()) > 0.9
+
+
+def test_guidance_scale_zero_is_guidance_off(toy: Toy) -> None:
+    s0 = s0_batch(toy, 2)
+    a = make(toy, n_candidates=8, guidance=False).plan(s0, generator=gen(5))
+    b = make(toy, n_candidates=8, guidance_scale=0.0).plan(s0, generator=gen(5))
+    assert torch.equal(a.candidates, b.candidates)
+
+
+def test_guidance_step_is_sigma_times_scale_squared_times_gradient(toy: Toy) -> None:
+    weights = torch.randn(H, 6, generator=gen(6))
+
+    def linear(traj: Trajectory) -> _Result:  # R = <w, tau>, so grad R = w
+        total = (traj.data * weights).sum((1, 2))
+        return _Result(total, {"lin": total})
+
+    sch = DDPMScheduler(K)
+    smp = make(toy, sch, reward=linear, guidance_scale=2.5)
+    tau = torch.randn(3, H, 6, generator=gen(7))
+    for k in (K, 5, 2):
+        out, finite = smp.apply_guidance(tau, k)
+        expected = tau + 2.5 * sch.posterior_variance(k) * toy.wrapper.scale.square() * weights
+        assert bool(finite)
+        torch.testing.assert_close(out, expected)
+    out, _ = smp.apply_guidance(tau, 1)  # Sigma_1 = 0: the last step is not guided
+    assert torch.equal(out, tau)
+
+
+def test_reward_sees_the_noise_level_while_guiding_and_none_when_ranking(toy: Toy) -> None:
+    reward = GoalReward()
+    make(toy, DDIMScheduler(K, 3), reward=reward, n_candidates=4).plan(s0_batch(toy, 1), generator=gen(8))
+    ks = [None if k is None else int(k[0]) for k in reward.calls]
+    assert ks == [7, 3, None]  # after the steps from 10 and 7; the step from 3 lands on x_0 (Sigma = 0)
+
+
+def test_projection_leaves_zero_violation(toy: Toy) -> None:
+    force = toy.layout.index("force")
+    box = ClampSet(force, -0.5, 0.5)
+    s0 = s0_batch(toy, 4)
+    free = make(toy, constraints=box, n_candidates=32, projection=False).plan(s0, generator=gen(2))
+    assert float(free.candidate_violation.max()) > 0.1  # the data's forces are often outside the box
+    res = make(toy, constraints=box, n_candidates=32, guidance_scale=3.0).plan(s0, generator=gen(2))
+    assert float(res.candidate_violation.max()) == 0.0
+    assert float(res.violation.max()) == 0.0
+    assert float(res.candidates[..., force].abs().max()) <= 0.5
+
+
+def test_registered_box_builder_projects_to_zero_violation(toy: Toy) -> None:
+    from dmpc.registry import BuildContext, get, load_builtins
+
+    load_builtins()
+    ctx = BuildContext(layout=toy.layout, horizon=H, dt=DT)
+    box = get("constraint", "box").bind(ctx, {"field": "force", "low": -0.4, "high": 0.4}, "constraints.box")
+    res = make(toy, constraints=box, n_candidates=16).plan(s0_batch(toy, 3), generator=gen(9))
+    assert float(res.candidate_violation.max()) == 0.0
+    assert bool(res.candidates[..., toy.layout.index("force")].abs().max() <= torch.tensor(0.4))
+
+
+def test_initial_state_stays_exactly_fixed(toy: Toy) -> None:
+    s0 = s0_batch(toy, 3) + torch.tensor([2.0, -2.0, 0.0, 0.0])  # outside the position box below
+    pos_box = ClampSet(toy.layout.index("pos"), -0.2, 0.2)
+    for sch in (DDPMScheduler(K), DDIMScheduler(K, 3)):
+        smp = make(toy, sch, constraints=pos_box, n_candidates=8, guidance_scale=3.0)
+        res = smp.plan(s0, generator=gen(10))
+        assert torch.equal(res.candidates[:, :, 0, :4], s0[:, None].expand(3, 8, 4))
+        warm = smp.plan(s0, warm_start=res.trajectory, skip_steps=1, generator=gen(11))
+        assert torch.equal(warm.candidates[:, :, 0, :4], s0[:, None].expand(3, 8, 4))
+        assert torch.equal(warm.trajectory[:, 0, :4], s0)
+
+
+def test_ranking_returns_the_best_candidate(toy: Toy) -> None:
+    reward = GoalReward()
+    res = make(toy, reward=reward, n_candidates=16, guidance_scale=1.0).plan(s0_batch(toy, 5), generator=gen(12))
+    assert isinstance(res, PlanResult)
+    assert res.candidates.shape == (5, 16, H, 6) and res.trajectory.shape == (5, H, 6)
+    assert torch.equal(res.best_index, res.candidate_rewards.argmax(1))
+    assert torch.equal(res.reward, res.candidate_rewards.max(1).values)
+    rows = torch.arange(5)
+    assert torch.equal(res.trajectory, res.candidates[rows, res.best_index])
+    again = reward(Trajectory(res.trajectory, toy.layout, DT))
+    torch.testing.assert_close(again.total, res.reward)
+    for name in ("goal", "effort"):
+        torch.testing.assert_close(res.reward_terms[name], again.terms[name])
+        assert torch.equal(res.reward_terms[name], res.candidate_terms[name][rows, res.best_index])
+    assert torch.equal(res.violation, torch.zeros(5))
+
+
+# -- warm start ----------------------------------------------------------------------------------
+@pytest.mark.parametrize(("scheduler", "m", "expected"), [
+    (DDPMScheduler(K), 0, list(range(10, 0, -1))),
+    (DDPMScheduler(K), 7, [3, 2, 1]),
+    (DDIMScheduler(K, 3), 0, [10, 7, 3]),
+    (DDIMScheduler(K, 3), 1, [7, 3]),
+])
+def test_warm_start_runs_the_remaining_steps(toy: Toy, scheduler: DDPMScheduler | DDIMScheduler, m: int,
+                                             expected: list[int]) -> None:
+    smp = make(toy, scheduler, n_candidates=4)
+    s0 = s0_batch(toy, 2)
+    warm = toy.data[:2].clone()
+    warm[:, 0, :4] = s0
+    counter = CountCalls(toy.wrapper.model)
+    try:
+        res = smp.plan(s0, warm_start=warm if m else None, skip_steps=m, generator=gen(13))
+    finally:
+        counter.close()
+    assert counter.n == len(expected) == res.steps
+    assert counter.k == expected and list(res.timesteps) == expected
+
+
+def test_warm_start_is_used(toy: Toy) -> None:
+    """Skipping all but the last step keeps the plan near the given one; a cold plan is far from it."""
+    warm = toy.data[100:900:100].clone()  # (8, H, D), real trajectories
+    s0 = warm[:, 0, :4].clone()
+    smp = make(toy, n_candidates=8, guidance=False)
+    near = smp.plan(s0, warm_start=warm, skip_steps=K - 1, generator=gen(14)).candidates
+    cold = smp.plan(s0, generator=gen(14)).candidates
+    d_near = (near - warm[:, None]).norm(dim=(2, 3)).mean()
+    d_cold = (cold - warm[:, None]).norm(dim=(2, 3)).mean()
+    assert d_near < 0.35 * d_cold, (d_near, d_cold)
+
+
+def test_skip_steps_is_validated(toy: Toy) -> None:
+    smp = make(toy, DDIMScheduler(K, 3), n_candidates=2)
+    s0 = s0_batch(toy, 1)
+    warm = toy.data[:1].clone()
+    with pytest.raises(DmpcError, match="needs a warm_start"):
+        smp.plan(s0, skip_steps=1)
+    for m in (3, -1):
+        with pytest.raises(DmpcError, match="skip_steps"):
+            smp.plan(s0, warm_start=warm, skip_steps=m)
+    with pytest.raises(DmpcError, match="warm_start must be"):
+        smp.plan(s0, warm_start=toy.data[:2], skip_steps=1)
+
+
+# -- determinism and failures --------------------------------------------------------------------
+def test_seeded_plans_are_deterministic(toy: Toy) -> None:
+    box = ClampSet(toy.layout.index("force"), -1.0, 1.0)
+    smp = make(toy, constraints=box, n_candidates=8, guidance_scale=2.0)
+    s0 = s0_batch(toy, 2)
+    a, b, c = (smp.plan(s0, generator=gen(seed)) for seed in (21, 21, 22))
+    assert torch.equal(a.candidates, b.candidates) and torch.equal(a.candidate_rewards, b.candidate_rewards)
+    assert not torch.equal(a.candidates, c.candidates)
+    w1, w2 = (smp.plan(s0, warm_start=a.trajectory, skip_steps=7, generator=gen(23)) for _ in range(2))
+    assert torch.equal(w1.candidates, w2.candidates)
+
+
+class _NaNDenoiser(Denoiser):
+    def forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return torch.full_like(x_k, float("nan"))
+
+
+def test_non_finite_model_output_raises(toy: Toy) -> None:
+    wrapper = DenoiserWrapper(_NaNDenoiser(H, 6), toy.wrapper.normalizer)
+    smp = DiffusionSampler(wrapper, DDPMScheduler(K), GoalReward(), ClampSet([4, 5], -1.0, 1.0), toy.layout, DT,
+                           n_candidates=4)
+    with pytest.raises(NonFinitePlanError, match="model"):
+        smp.plan(s0_batch(toy, 2), generator=gen(0))
+    assert issubclass(NonFinitePlanError, DmpcError)
+
+
+def test_non_finite_reward_raises(toy: Toy) -> None:
+    def nan_reward(traj: Trajectory) -> _Result:
+        total = traj.data.sum((1, 2)) * float("nan")
+        return _Result(total, {})
+
+    for guidance in (True, False):
+        with pytest.raises(NonFinitePlanError, match="reward"):
+            make(toy, reward=nan_reward, n_candidates=4, guidance=guidance).plan(s0_batch(toy, 1), generator=gen(0))
+
+
+def test_bad_inputs_are_user_errors(toy: Toy) -> None:
+    with pytest.raises(DmpcError, match="s0 must be"):
+        make(toy, n_candidates=2).plan(torch.zeros(2, 6))
+    with pytest.raises(DmpcError, match="n_candidates"):
+        make(toy, n_candidates=0)
+    with pytest.raises(DmpcError, match="guidance_scale"):
+        make(toy, guidance_scale=-1.0)
+    with pytest.raises(DmpcError, match="D = 3"):
+        DiffusionSampler(toy.wrapper, DDPMScheduler(K), GoalReward(), None,
+                         Layout.from_dict({"fields": [{"name": "p", "width": 3}]}), DT)
+
+    def constant(traj: Trajectory) -> _Result:
+        return _Result(torch.zeros(traj.batch), {})
+
+    with pytest.raises(DmpcError, match="differentiabl"):
+        make(toy, reward=constant, n_candidates=2).plan(s0_batch(toy, 1))
+    res = make(toy, reward=constant, n_candidates=2, guidance=False).plan(s0_batch(toy, 1))  # ranking only: fine
+    assert res.reward.shape == (1,)
