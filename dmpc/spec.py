@@ -37,8 +37,9 @@ class PlannerSpec(_Strict):
     def _check(self) -> PlannerSpec:
         if self.cache_skip >= self.steps:
             raise ValueError(f"cache_skip (m={self.cache_skip}) must be smaller than steps (K={self.steps})")
-        if self.replan_margin > self.horizon:
-            raise ValueError(f"replan_margin (D={self.replan_margin}) exceeds horizon (H={self.horizon})")
+        if 2 * self.replan_margin > self.horizon:
+            raise ValueError(f"replan_margin (D={self.replan_margin}) must be at most half the horizon "
+                             f"(H={self.horizon}): one plan is in flight at a time and needs D ticks")
         return self
 
 

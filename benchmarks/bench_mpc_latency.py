@@ -1,0 +1,314 @@
+"""Plan latency of the MPC runtime under the paper's deployment configs (A-E), in closed loop.
+
+    python benchmarks/bench_mpc_latency.py                          # toy point mass, N = 16, CPU
+    python benchmarks/bench_mpc_latency.py --configs A D E C --threads 1 --ticks 400
+    python benchmarks/bench_mpc_latency.py --checkpoint runs/go2 --task tasks/walk.yaml --device cuda
+
+Configs (replan margin D, cached steps m, refresh on command change):
+    A  D=0, m=0                (every plan cold, plan-and-wait)
+    B  D=0, m=7, no refresh
+    C  D=0, m=0, DDIM with 3 inference steps
+    D  D=3, m=7, no refresh
+    E  D=3, m=7, refresh       (the default)
+
+Toy (no ``--checkpoint``): a small MLP denoiser fit for ``--train-steps`` steps to the scripted
+point-mass data, a reward pulling ``pos`` to a goal; E point masses (``--envs``) are simulated with
+the toy dynamics and the goal (the "command", passed to ``act(command=...)``) jumps every
+``--switch-every`` ticks, so config E refreshes and D does not.
+
+Checkpoint (``--checkpoint`` + ``--task``): the checkpoint's model, layout, horizon and dt, the
+task's rewards, constraints and planner settings (N, guidance, projection; D, m, refresh and the
+sampler are the config's). No simulator is needed: the observation at each tick is the active
+plan's own prediction for that tick (an open-loop "dream" of the model), starting from the
+normalizer's mean state. When the layout has a ``command`` field its columns are overwritten with
+the ``--commands`` sequence, one entry per ``--switch-every`` ticks.
+
+Latency is the wall time of one ``sampler.plan`` call as the controller records it (CUDA is
+synchronized); the first ``--skip-plans`` plans (warm-up) are left out. ``--mode lockstep`` (the
+default) computes each plan synchronously; ``--mode realtime`` runs the loop at ``--rate`` Hz with
+the planner on its own thread and also reports deadline misses. ``max Hz`` is the control rate at
+which the p99 plan still fits in the D-tick margin (1000 D / p99); it is '-' for D = 0, where the
+loop waits for every plan.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper
+from dmpc.errors import DmpcError
+from dmpc.layout import Layout, Trajectory
+from dmpc.mpc import MPCController
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str
+    replan_margin: int
+    cache_skip: int
+    cache_refresh: bool
+    ddim_steps: int | None = None  # None: the training scheduler (DDPM, all K steps)
+
+    def describe(self) -> str:
+        sampler = f"DDIM {self.ddim_steps}" if self.ddim_steps else "DDPM"
+        refresh = "refresh" if self.cache_refresh else "no-refresh"
+        return f"D={self.replan_margin} m={self.cache_skip} {refresh} {sampler}"
+
+
+CONFIGS: dict[str, Config] = {
+    "A": Config("A", 0, 0, False),
+    "B": Config("B", 0, 7, False),
+    "C": Config("C", 0, 0, False, ddim_steps=3),
+    "D": Config("D", 3, 7, False),
+    "E": Config("E", 3, 7, True),
+}
+
+
+@dataclass
+class Setup:
+    """Everything a config run needs, independent of the config."""
+
+    wrapper: DenoiserWrapper
+    train_scheduler: DDPMScheduler | DDIMScheduler
+    layout: Layout
+    horizon: int
+    dt: float
+    make_sampler: Callable[[DDPMScheduler | DDIMScheduler], Any]
+    initial_state: Callable[[int], torch.Tensor]  # E -> (E, S)
+    next_state: Callable[[MPCController, torch.Tensor, torch.Tensor, int], torch.Tensor]  # ctrl, s, a, t -> s'
+    command: Callable[[int, torch.Tensor], tuple[torch.Tensor, torch.Tensor | None]]  # t, s -> (s, command)
+    command_field: str | None
+
+
+def inference_scheduler(train: DDPMScheduler | DDIMScheduler, ddim_steps: int | None) -> DDPMScheduler | DDIMScheduler:
+    if ddim_steps is None:
+        return train
+    cfg = train.to_config()
+    K = int(cfg.get("num_steps", cfg.get("num_train_steps")))
+    return DDIMScheduler(K, ddim_steps, beta_schedule=cfg["beta_schedule"], beta_start=cfg["beta_start"],
+                         beta_end=cfg["beta_end"], clip_sample=cfg["clip_sample"])
+
+
+# -- the toy ----------------------------------------------------------------------------------------
+class GoalReward:
+    """R = -(1/H) sum_t ||pos_t - goal||^2 with a goal that can be moved between plans; (B,)."""
+
+    def __init__(self, layout: Layout, envs: int, candidates: int) -> None:
+        self.cols = layout.index("pos")
+        self.repeat = candidates
+        self.goal = torch.zeros(envs, 2)
+
+    def __call__(self, traj: Trajectory) -> torch.Tensor:
+        goal = self.goal.to(traj.data).repeat_interleave(self.repeat, dim=0)[:, None]  # rows are env-major
+        return -(traj.data[..., self.cols] - goal).square().sum(-1).mean(-1)
+
+
+def toy_setup(args: argparse.Namespace, device: torch.device) -> Setup:
+    from dmpc.diffusion import MLPDenoiser, Normalizer, fit
+    from dmpc.rewards.composite import CompositeReward
+    from dmpc.sampler import DiffusionSampler
+    from dmpc.toy.point_mass import DT, PointMass, generate_dataset, point_mass_layout
+
+    H, E, N = args.horizon, args.envs, args.candidates
+    layout = point_mass_layout()
+    torch.manual_seed(args.seed)
+    data = generate_dataset(num_episodes=256, length=48, horizon=H + 1, stride=2, seed=args.seed)
+    wrapper = DenoiserWrapper(MLPDenoiser(H + 1, layout.dim, hidden=args.hidden, depth=2, emb_dim=32),
+                              Normalizer.fit(data)).to(device)
+    train = DDPMScheduler(args.steps)
+    if args.train_steps > 0:
+        t0 = time.perf_counter()
+        losses = fit(wrapper, train, data, steps=args.train_steps, batch_size=256, lr=3e-3,
+                     cond_idx=layout.indices("state"), generator=torch.Generator(device=device).manual_seed(0))
+        print(f"toy model: {args.train_steps} training steps in {time.perf_counter() - t0:.1f} s, "
+              f"final loss {losses[-1]:.3f}")
+    wrapper.eval()
+    goal_reward = GoalReward(layout, E, N)
+    goals = torch.tensor([[1.5, -1.0], [-1.0, 1.0], [0.0, -1.5], [1.0, 1.0]], device=device)
+    system = PointMass()
+
+    def make_sampler(scheduler: DDPMScheduler | DDIMScheduler) -> DiffusionSampler:
+        return DiffusionSampler(wrapper, scheduler, CompositeReward([("goal", 1.0, goal_reward)]), None, layout, DT,
+                                n_candidates=N, guidance=True, guidance_scale=args.guidance_scale)
+
+    def initial_state(envs: int) -> torch.Tensor:
+        s = torch.zeros(envs, 4, device=device)
+        s[:, :2] = torch.linspace(-0.8, 0.8, envs, device=device)[:, None]
+        return s
+
+    def command(t: int, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        goal = goals[(t // args.switch_every) % len(goals)].expand(s.shape[0], 2)
+        goal_reward.goal = goal.clone()
+        return s, goal
+
+    def next_state(ctrl: MPCController, s: torch.Tensor, a: torch.Tensor, t: int) -> torch.Tensor:
+        return system.step(s, a.to(s))
+
+    return Setup(wrapper, train, layout, H, DT, make_sampler, initial_state, next_state, command, None)
+
+
+# -- a checkpoint + task -----------------------------------------------------------------------------
+def checkpoint_setup(args: argparse.Namespace, device: torch.device) -> Setup:
+    from dmpc.checkpoint import check_layout, load_checkpoint
+    from dmpc.sampler import DiffusionSampler
+    from dmpc.task import load_task, resolve_layout
+
+    if not args.task:
+        raise DmpcError("--checkpoint needs --task (the rewards, constraints and planner settings to plan with)")
+    ckpt = load_checkpoint(args.checkpoint, device)
+    task = load_task(args.task, args.override)
+    planner = task.spec.planner
+    layout, H, dt = ckpt.layout, ckpt.horizon, ckpt.dt
+    check_layout(layout, resolve_layout(task.spec)[0])
+    objective = task.build_objective(layout, H + 1, dt, device=str(device))
+    state_idx = layout.indices("state")
+    has_command = "command" in layout.names
+    cmd_cols = [state_idx.index(c) for c in layout.index("command")] if has_command else []
+    commands = [[float(v) for v in c.split(",")] for c in args.commands.split(";") if c.strip()]
+    if has_command and any(len(c) != len(cmd_cols) for c in commands):
+        raise DmpcError(f"--commands: each entry needs {len(cmd_cols)} comma-separated numbers (the layout's "
+                        f"command field), got {args.commands!r}")
+    mean_state = ckpt.wrapper.normalizer.offset[state_idx].to(device)
+
+    def make_sampler(scheduler: DDPMScheduler | DDIMScheduler) -> DiffusionSampler:
+        return DiffusionSampler(ckpt.wrapper, scheduler, objective.reward, objective.constraints, layout, dt,
+                                n_candidates=args.candidates or planner.n_candidates, guidance=planner.guidance,
+                                guidance_scale=planner.guidance_scale, projection=planner.projection)
+
+    def initial_state(envs: int) -> torch.Tensor:
+        return mean_state.expand(envs, -1).clone()
+
+    def command(t: int, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if has_command and commands:
+            s = s.clone()
+            s[:, cmd_cols] = torch.tensor(commands[(t // args.switch_every) % len(commands)], device=s.device,
+                                          dtype=s.dtype)
+        return s, None
+
+    def next_state(ctrl: MPCController, s: torch.Tensor, a: torch.Tensor, t: int) -> torch.Tensor:
+        plan = ctrl.active_plan
+        assert plan is not None
+        return plan.trajectory[:, plan.row(t + 1), state_idx].clone()  # the plan's own prediction
+
+    print(f"checkpoint {args.checkpoint}: layout D={layout.dim}, H={H}, dt={dt}, "
+          f"{sum(p.numel() for p in ckpt.wrapper.model.parameters()):,} parameters; task {args.task}")
+    return Setup(ckpt.wrapper, ckpt.scheduler(), layout, H, dt, make_sampler, initial_state, next_state, command,
+                 "command" if has_command else None)
+
+
+# -- running ------------------------------------------------------------------------------------------
+def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str, Any]:
+    scheduler = inference_scheduler(setup.train_scheduler, cfg.ddim_steps)
+    if cfg.cache_skip >= scheduler.num_inference_steps:
+        raise DmpcError(f"config {cfg.name}: m={cfg.cache_skip} needs more than {scheduler.num_inference_steps} steps")
+    sampler = setup.make_sampler(scheduler)
+    ctrl = MPCController(sampler, setup.layout, setup.horizon, cfg.replan_margin, cfg.cache_skip, cfg.cache_refresh,
+                         0, args.mode, args.seed, command_field=setup.command_field if cfg.cache_refresh else None)
+    s, cmd = setup.command(0, setup.initial_state(args.envs))
+    period = 1.0 / args.rate
+    with ctrl:
+        ctrl.reset(s, command=cmd)
+        next_tick = time.perf_counter()
+        for t in range(args.ticks):
+            s, cmd = setup.command(t, s)
+            a = ctrl.act(s, command=cmd)
+            s = setup.next_state(ctrl, s, a, t)
+            if args.mode == "realtime":
+                next_tick += period
+                delay = next_tick - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+        st = ctrl.stats()
+    lat = np.asarray(st["latency_ms"][args.skip_plans:])
+    cold = np.asarray(st["latency_cold"][args.skip_plans:], dtype=bool)
+    if lat.size == 0:
+        raise DmpcError(f"config {cfg.name}: no plans left after skipping {args.skip_plans}; raise --ticks")
+    n_steps = scheduler.num_inference_steps
+    steps = np.where(cold, n_steps, n_steps - cfg.cache_skip)
+    p99 = float(np.percentile(lat, 99))
+    return {
+        "config": cfg.name, "what": cfg.describe(), "plans": int(lat.size), "cold": int(cold.sum()),
+        "steps": float(steps.mean()), "p50": float(np.percentile(lat, 50)), "p99": p99, "mean": float(lat.mean()),
+        "cold_p50": float(np.percentile(lat[cold], 50)) if cold.any() else math.nan,
+        "warm_p50": float(np.percentile(lat[~cold], 50)) if (~cold).any() else math.nan,
+        "max_hz": 1000.0 * cfg.replan_margin / p99 if cfg.replan_margin > 0 else math.nan,
+        "misses": st["deadline_misses"], "stale": st["stale_ticks"], "non_finite": st["non_finite_plans"],
+    }
+
+
+def fmt(x: float, spec: str = ".1f") -> str:
+    return "-" if isinstance(x, float) and math.isnan(x) else format(x, spec)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    ap.add_argument("--checkpoint", help="a dmpc checkpoint (folder, stem or file); default: the toy model")
+    ap.add_argument("--task", help="task YAML (with --checkpoint)")
+    ap.add_argument("--override", nargs="*", default=[], help="Hydra overrides for --task")
+    ap.add_argument("--commands", default="0.8,0,0;0.5,0,1.0;-0.8,0,0",
+                    help="command sequence for a layout with a command field: 'a,b,c;d,e,f;...'")
+    ap.add_argument("--candidates", type=int, default=16, help="N (0 with --checkpoint: the task's)")
+    ap.add_argument("--envs", type=int, default=1, help="E, envs planned in one batch")
+    ap.add_argument("--ticks", type=int, default=400, help="control ticks per config")
+    ap.add_argument("--switch-every", type=int, default=30, help="ticks between command (goal) changes")
+    ap.add_argument("--skip-plans", type=int, default=3, help="warm-up plans left out of the statistics")
+    ap.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    ap.add_argument("--rate", type=float, default=50.0, help="control rate in Hz for --mode realtime")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    ap.add_argument("--seed", type=int, default=0)
+    toy = ap.add_argument_group("toy model")
+    toy.add_argument("--horizon", type=int, default=11, help="H")
+    toy.add_argument("--steps", type=int, default=10, help="K, DDPM steps")
+    toy.add_argument("--hidden", type=int, default=96)
+    toy.add_argument("--train-steps", type=int, default=800, help="0: an untrained model (latency is the same)")
+    toy.add_argument("--guidance-scale", type=float, default=100.0)
+    args = ap.parse_args(argv)
+
+    try:
+        from dmpc.checkpoint import resolve_device
+
+        if args.threads > 0:
+            torch.set_num_threads(args.threads)
+        device = resolve_device(args.device)
+        if args.envs < 1 or args.ticks < 1 or args.switch_every < 1 or args.rate <= 0:
+            raise DmpcError("--envs, --ticks, --switch-every and --rate must be positive")
+        setup = checkpoint_setup(args, device) if args.checkpoint else toy_setup(args, device)
+        n = args.candidates or "task"
+        print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, mode {args.mode}, "
+              f"E={args.envs}, N={n}, H={setup.horizon}, {args.ticks} ticks, command change every "
+              f"{args.switch_every} ticks, first {args.skip_plans} plans skipped")
+        rows = [run_config(setup, CONFIGS[c], args) for c in args.configs]
+    except DmpcError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    head = (f"{'cfg':<4}{'setting':<30}{'plans':>6}{'cold':>6}{'steps':>7}{'p50 ms':>9}{'p99 ms':>9}{'mean':>8}"
+            f"{'cold p50':>10}{'warm p50':>10}{'max Hz':>8}")
+    if args.mode == "realtime":
+        head += f"{'misses':>8}{'stale':>7}"
+    print(head)
+    for r in rows:
+        line = (f"{r['config']:<4}{r['what']:<30}{r['plans']:>6}{r['cold']:>6}{r['steps']:>7.1f}{fmt(r['p50']):>9}"
+                f"{fmt(r['p99']):>9}{fmt(r['mean']):>8}{fmt(r['cold_p50']):>10}{fmt(r['warm_p50']):>10}"
+                f"{fmt(r['max_hz'], '.0f'):>8}")
+        if args.mode == "realtime":
+            line += f"{r['misses']:>8}{r['stale']:>7}"
+        print(line)
+        if r["non_finite"]:
+            print(f"    config {r['config']}: {r['non_finite']} non-finite plan(s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
