@@ -1,0 +1,118 @@
+"""The base class of dmpc's built-in convex sets: described as rows for the fast path and to cvxpy.
+
+An :class:`ExpressibleSet` knows which trajectory entries it reads (a :class:`Selection`) and
+describes itself twice, independently: as :class:`RowBlock`\\ s (linear rows with interval or
+p-norm-ball cones) for the batched ADMM of :mod:`dmpc.constraints.fast_projection`, and as cvxpy
+constraints for the exact path of :mod:`dmpc.constraints.cvx_projection`. That double description
+is what lets :class:`~dmpc.constraints.intersection.Intersection` solve one joint problem for
+several sets on either path. ``method`` picks the path of :meth:`project`; sets with a closed-form
+projection override :meth:`project_fast`.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from typing import TYPE_CHECKING, Literal
+
+import torch
+
+from dmpc.constraints.admm import AdmmSettings
+from dmpc.constraints.base import ConstraintSet
+from dmpc.constraints.fast_projection import FastProjector, RowBlock
+from dmpc.constraints.selection import Selection
+
+if TYPE_CHECKING:  # cvxpy is imported on first use of the exact path (it costs about a second)
+    import cvxpy as cp
+
+    from dmpc.constraints.cvx_projection import CvxGrid, CvxpyProjector
+
+Method = Literal["fast", "cvxpy"]
+
+
+class ExpressibleSet(ConstraintSet):
+    """A convex set on some columns (and steps) of a (B, H, D) trajectory with two projection paths."""
+
+    def __init__(self, sel: Selection, method: Method = "fast", settings: AdmmSettings | None = None) -> None:
+        if method not in ("fast", "cvxpy"):
+            raise sel.fail(f"method must be 'fast' or 'cvxpy', got {method!r}")
+        self.sel = sel
+        self.name = sel.label
+        self.method: Method = method
+        self.settings = settings or AdmmSettings()
+        self._fast: FastProjector | None = None
+        self._cvx: CvxpyProjector | None = None
+
+    # -- description ----------------------------------------------------------------------------
+    @property
+    def columns(self) -> tuple[int, ...]:
+        return self.sel.cols
+
+    @property
+    def horizon(self) -> int:
+        return self.sel.horizon
+
+    @property
+    def dim(self) -> int:
+        return self.sel.dim
+
+    @abstractmethod
+    def blocks(self) -> list[RowBlock]:
+        """The set as rows with cones, for the fast path."""
+
+    @abstractmethod
+    def cvxpy_constraints(self, Z: cp.Expression, grid: CvxGrid) -> list[cp.Constraint]:
+        """The set as cvxpy constraints on the stacked variable (see :class:`CvxGrid`)."""
+
+    # -- projection -----------------------------------------------------------------------------
+    def fast_projector(self) -> FastProjector:
+        if self._fast is None:
+            self._fast = FastProjector(self.blocks(), self.horizon, self.dim, self.settings)
+        return self._fast
+
+    def cvxpy_projector(self) -> CvxpyProjector:
+        if self._cvx is None:
+            from dmpc.constraints.cvx_projection import CvxpyProjector
+
+            self._cvx = CvxpyProjector([self], self.horizon, self.name)
+        return self._cvx
+
+    def project(self, tau: torch.Tensor) -> torch.Tensor:
+        self.sel.check_tau(tau)
+        with torch.no_grad():
+            if self.method == "cvxpy":
+                return self.cvxpy_projector().project(tau)
+            return self.project_fast(tau)
+
+    def project_fast(self, tau: torch.Tensor) -> torch.Tensor:
+        """The fast path (batched ADMM unless a subclass has a closed form)."""
+        return self.fast_projector().project(tau)
+
+    def project_cvxpy(self, tau: torch.Tensor) -> torch.Tensor:
+        """The exact path, whatever ``method`` says (tests and benchmarks compare the two)."""
+        self.sel.check_tau(tau)
+        with torch.no_grad():
+            return self.cvxpy_projector().project(tau)
+
+    def check_feasible(self) -> None:
+        from dmpc.constraints.cvx_projection import check_nonempty
+
+        check_nonempty([self], self.horizon, self.name)
+
+    # -- helpers for subclasses -----------------------------------------------------------------
+    def _cols(self, tau: torch.Tensor) -> torch.Tensor:
+        """(B, S, k): the selected columns at the selected steps."""
+        x = tau[..., list(self.sel.cols)]
+        if len(self.sel.steps) != self.horizon:
+            x = x[:, list(self.sel.steps)]
+        return x
+
+    def _put(self, tau: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """tau with the selected entries replaced by ``x`` (B, S, k)."""
+        out = tau.detach().clone()
+        cols = torch.as_tensor(self.sel.cols, device=tau.device)
+        if len(self.sel.steps) == self.horizon:
+            out[..., cols] = x.to(tau.dtype)
+        else:
+            steps = torch.as_tensor(self.sel.steps, device=tau.device)
+            out[:, steps[:, None], cols[None, :]] = x.to(tau.dtype)
+        return out
