@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from dmpc.errors import DmpcError
 
@@ -26,6 +27,13 @@ def command(name: str, help: str, args: Callable[[argparse.ArgumentParser], None
     return deco
 
 
+def console() -> Any:
+    """A rich console; a wide fixed width when output is not a terminal (logs, pipes, CI)."""
+    from rich.console import Console
+
+    return Console(width=None if sys.stdout.isatty() else 160)
+
+
 # -- dmpc plugins ----------------------------------------------------------------------------
 def _plugins_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plugin", action="append", default=[], metavar="MODULE_OR_FILE",
@@ -35,7 +43,6 @@ def _plugins_args(p: argparse.ArgumentParser) -> None:
 
 @command("plugins", "list every reward term and constraint with its parameters", _plugins_args)
 def _plugins(args: argparse.Namespace) -> int:
-    from rich.console import Console
     from rich.table import Table
 
     from dmpc import registry
@@ -46,7 +53,7 @@ def _plugins(args: argparse.Namespace) -> int:
 
         plugins += load_task(args.task).spec.plugins
     registry.load_all(plugins)
-    console = Console(width=None if sys.stdout.isatty() else 200)
+    out = console()
     for kind in ("reward", "constraint"):
         table = Table(title=f"{kind} terms", show_lines=False, expand=False)
         table.add_column("name", style="bold cyan", no_wrap=True)
@@ -56,7 +63,7 @@ def _plugins(args: argparse.Namespace) -> int:
         for name, info in registry.all_terms(kind).items():
             params = "\n".join(f"{n}: {t} = {d}" for n, t, d in info.describe_params()) or "-"
             table.add_row(name, params, info.doc, info.source)
-        console.print(table)
+        out.print(table)
     return 0
 
 
@@ -69,17 +76,16 @@ def _validate_args(p: argparse.ArgumentParser) -> None:
 @command("validate", "compose and check a task; print the resolved task", _validate_args)
 def _validate(args: argparse.Namespace) -> int:
     import yaml
-    from rich.console import Console
 
     from dmpc.task import load_task, resolve_layout
 
     task = load_task(args.task, args.overrides)
     layout, dt = resolve_layout(task.spec)
     objective = task.build_objective(layout, task.spec.planner.horizon + 1, dt)
-    console = Console()
-    console.print(yaml.safe_dump(task.spec.model_dump(mode="json"), sort_keys=False).rstrip())
+    out = console()
+    print(yaml.safe_dump(task.spec.model_dump(mode="json"), sort_keys=False).rstrip())
     n_sets = 0 if objective.constraints is None else len(getattr(objective.constraints, "sets", [0]))
-    console.print(f"[green]ok[/green]: {task.path.name}: {len(task.spec.rewards)} reward term(s), "
+    out.print(f"[green]ok[/green]: {task.path.name}: {len(task.spec.rewards)} reward term(s), "
                   f"{n_sets} constraint set(s), layout D={layout.dim}")
     return 0
 
@@ -109,7 +115,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    # Hydra overrides may follow flags (`dmpc run t.yaml -m a=1,2 b=3`): argparse leaves them over.
+    overrides = [a for a in extra if "=" in a or a.startswith("~")]
+    if hasattr(args, "overrides") and len(overrides) == len(extra):
+        args.overrides = [*args.overrides, *overrides]
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if not args.command:
         parser.print_help()
         return 2

@@ -1,0 +1,320 @@
+"""`dmpc run TASK [key=value ...] [-m]`: closed-loop Diffusion-MPC episodes, one run or a Hydra sweep.
+
+Single run: compose + validate the task, load the checkpoint, run the episodes with a live view,
+write ``summary.json`` and ``steps.csv`` to the results folder, print the summary.
+
+Sweep (``-m``): every combination of the sweep overrides is composed and validated first (a bad
+value fails before any job starts); then Hydra's multirun launches the jobs, through the basic
+launcher, or ``hydra/launcher=joblib`` (local, parallel), ``hydra/launcher=submitit_slurm`` or any
+other installed launcher. Jobs write into ``<sweep dir>/<override dirname>``; a job whose folder
+already holds a ``summary.json`` is skipped, so re-running an interrupted sweep resumes it. At the
+end a comparison table (``comparison.csv``) and a plot (``comparison.png``) cover every run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from dmpc.cli import command, console
+from dmpc.errors import DmpcError
+
+SUMMARY_KEYS = ("stability", "velocity_error", "energy_per_meter", "mean_power", "violation_planned_max",
+                "violation_executed_max", "plan_latency_ms_p50", "plan_latency_ms_p99", "control_rate_hz_planner")
+
+
+def _args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("task", help="task YAML file")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides key=value (a,b,c sweeps with -m)")
+    p.add_argument("-m", "--multirun", action="store_true", help="sweep: one run per combination of values")
+    p.add_argument("--out", type=Path, help="results folder (single run) or sweep folder (-m)")
+    p.add_argument("--no-live", dest="live", action="store_false", help="no live view; print the summary only")
+    p.add_argument("--video", action="store_true", help="also render a clip of the first episode")
+
+
+@command("run", "run a task in closed loop (or sweep it with -m) and summarize", _args)
+def _run(args: argparse.Namespace) -> int:
+    from dmpc.task import load_task
+
+    if args.multirun:
+        return _sweep(args)
+    task = load_task(args.task, args.overrides)
+    out = args.out or _default_out(task.spec.name, task.spec.run.output_dir)
+    summary = run_one(task, out, args.overrides, live=args.live and task.spec.run.live and sys.stdout.isatty(),
+                      video=args.video or task.spec.run.video)
+    print_summary(summary, out)
+    return 0
+
+
+def _default_out(name: str, configured: str | None) -> Path:
+    if configured:
+        return Path(configured)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path("runs") / name / stamp
+    i = 1
+    while out.exists():  # two runs started in the same second get their own folders
+        out = Path("runs") / name / f"{stamp}-{i}"
+        i += 1
+    return out
+
+
+def run_one(task: Any, out: Path, overrides: list[str], *, live: bool = False, video: bool = False) -> Any:
+    """Load the planner for ``task`` and run its episodes into ``out``; returns the EpisodeSummary."""
+    from dmpc import robots
+    from dmpc.closed_loop import run_episodes
+    from dmpc.planner import build_planner, load_task_checkpoint
+
+    loaded = load_task_checkpoint(task, task.spec.planner.device)
+    planner = build_planner(task, loaded)
+    try:
+        robots.config_class(task.spec.robot).coerce(task.spec.env)
+    except DmpcError as exc:
+        raise DmpcError(f"env: {exc}") from None
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "task.json").write_text(json.dumps(task.config, indent=2))
+
+    def factory(env_cfg: dict[str, Any]) -> Any:
+        return robots.make(task.spec.robot, env_cfg)
+
+    if live:
+        from dmpc.commands.live import LiveView
+
+        with LiveView(task.spec.name, task.spec.run.episodes) as view:
+            summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides, on_tick=view.update)
+    else:
+        summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides)
+    if video:
+        _render_video(task, planner, out)
+    return summary
+
+
+def _render_video(task: Any, planner: Any, out: Path) -> None:
+    from dmpc import robots
+    from dmpc.mpc.runtime import MPCController
+    from dmpc.robots.go2.render import render_episode
+
+    controller = MPCController.from_spec(planner.sampler, planner.layout, task.spec.planner, seed=task.spec.seed)
+    import numpy as np
+    import torch
+
+    def policy(obs: Any, info: dict[str, Any]) -> Any:
+        state = torch.as_tensor(np.asarray(info["state"])[None], dtype=torch.float32, device=planner.device)
+        if controller.tick == 0:
+            controller.reset(state)
+        return controller.act(state)[0].cpu().numpy()
+
+    env = robots.make(task.spec.robot, task.spec.env)
+    try:
+        render_episode(env, policy, min(task.spec.run.seconds, 10.0), out / "episode0.mp4")
+    finally:
+        controller.close()
+        env.close()
+
+
+def print_summary(summary: Any, out: Path) -> None:
+    from rich.table import Table
+
+    s = summary
+    table = Table(title=f"dmpc run: {s.task} ({s.episodes} episodes x {s.seconds:g} s)", show_header=False)
+    table.add_column("measure", style="bold")
+    table.add_column("value")
+
+    def fmt(v: float | None, spec: str = ".3f") -> str:
+        return "n/a" if v is None else format(v, spec)
+
+    table.add_row("stability (no fall)", f"{s.stability:.0%} ({s.episodes - s.falls}/{s.episodes})")
+    table.add_row("velocity error E_v", fmt(s.velocity_error, ".1%"))
+    table.add_row("energy per meter (J/m)", fmt(s.energy_per_meter, ".1f"))
+    table.add_row("mean mechanical power (W)", fmt(s.mean_power, ".1f"))
+    for name, v in s.reward_terms_planned.items():
+        ex = s.reward_terms_executed.get(name)
+        table.add_row(f"reward {name} (planned / executed)", f"{v:.4g} / {fmt(ex, '.4g')}")
+    table.add_row("constraint violation max (planned / executed)",
+                  f"{s.violation_planned_max:.2e} / {s.violation_executed_max:.2e}")
+    table.add_row("plan latency p50 / p99 (ms)", f"{s.plan_latency_ms_p50:.1f} / {s.plan_latency_ms_p99:.1f}")
+    table.add_row("control rate sustained at p99 (Hz)", f"{s.control_rate_hz_planner:.1f}")
+    table.add_row("plans (cold) / non-finite", f"{s.plans} ({s.cold_plans}) / {s.nonfinite_plans}")
+    table.add_row("results", str(out))
+    console().print(table)
+
+
+# -- sweeps ----------------------------------------------------------------------------------
+def sweep_combinations(overrides: list[str]) -> tuple[list[list[str]], list[str]]:
+    """Every combination of the sweep overrides, in the order Hydra's basic sweeper launches them
+    (job ``i`` gets combination ``i``), and the keys that are swept."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except Exception as exc:
+        from dmpc.config import hydra_message
+
+        raise DmpcError(f"overrides: {hydra_message(exc)}") from None
+    task_overrides = [o for o in parsed if not o.get_key_element().startswith("hydra")]
+    swept = [o.get_key_element() for o in task_overrides if o.is_sweep_override()]
+    batches = BasicSweeper.split_arguments(task_overrides, None)
+    return [list(c) for batch in batches for c in batch], swept
+
+
+def _label(combo: list[str], swept: list[str]) -> str:
+    """A run's name in tables: its values of the swept keys."""
+    keys = tuple(swept)
+    parts = [c for c in combo if c.lstrip("+~").split("=", 1)[0] in keys]
+    return ",".join(parts) or "default"
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from dmpc.config import check_task_file, searchpath_override
+    from dmpc.task import load_task
+
+    combos, swept = sweep_combinations(args.overrides)
+    first = None
+    for combo in combos:  # a wrong value fails here, before any job runs
+        task = load_task(args.task, combo)
+        first = first or task
+    assert first is not None
+    path = check_task_file(args.task)
+    digest = hashlib.sha256(json.dumps(sorted(args.overrides)).encode()).hexdigest()[:8]
+    sweep_dir = (args.out or Path("runs") / first.spec.name / f"sweep-{digest}").resolve()
+    done = [i for i in range(len(combos)) if (sweep_dir / _job_dirname(i) / "summary.json").is_file()]
+    if done:
+        print(f"dmpc run: resuming sweep in {sweep_dir}: {len(done)} of {len(combos)} runs already done")
+    _launch_hydra(path, args.overrides, sweep_dir, searchpath_override(path))
+    rows = collect_sweep(sweep_dir, [_label(c, swept) for c in combos])
+    print_comparison(rows, sweep_dir)
+    missing = [r for r in rows if r["status"] != "done"]
+    return 1 if missing else 0
+
+
+def _job_dirname(index: int) -> str:
+    """The folder of sweep job ``index`` (Hydra's job number), inside the sweep folder."""
+    return str(index)
+
+
+def _launch_hydra(path: Path, overrides: list[str], sweep_dir: Path, searchpath: str) -> None:
+    """Run Hydra's multirun on ``path`` with ``overrides``; jobs call :func:`_hydra_job`."""
+    import hydra
+
+    argv = [
+        "dmpc-run", "--config-path", str(path.parent), "--config-name", path.stem, "--multirun",
+        searchpath, f"hydra.sweep.dir={sweep_dir}", "hydra.sweep.subdir=${hydra:job.num}",
+        "hydra.job.chdir=false", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled",
+        f"+_dmpc_task_file={path}", *overrides,
+    ]
+    main = hydra.main(version_base="1.3", config_path=None, config_name=None)(_hydra_job)
+    old = sys.argv
+    sys.argv = argv
+    try:
+        main()
+    finally:
+        sys.argv = old
+
+
+def _hydra_job(cfg: Any) -> float | None:
+    """One sweep job (runs in the launcher's process): compose -> validate -> run, unless already done."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    from dmpc import registry
+    from dmpc.spec import parse_task
+    from dmpc.task import Task
+
+    hc = HydraConfig.get()
+    out = Path(hc.runtime.output_dir)
+    overrides = [o for o in hc.overrides.task if not o.startswith("+_dmpc_task_file")]
+    if (out / "summary.json").is_file():
+        print(f"skip [{out.name}] (done before) {' '.join(overrides)}")
+        return None
+    data = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(data, dict)
+    task_file = Path(str(data.pop("_dmpc_task_file")))
+    data.pop("hydra", None)
+    try:
+        spec = parse_task(data, source=task_file.name)
+        registry.load_all(spec.plugins, base_dir=task_file.parent)
+        task = Task(spec=spec, config=data, path=task_file)
+        summary = run_one(task, out, overrides, live=False, video=spec.run.video)
+    except DmpcError as exc:
+        (out / "error.txt").write_text(str(exc) + "\n")
+        print(f"dmpc run: {out.name}: error: {exc}", file=sys.stderr)
+        return None
+    ev = "n/a" if summary.velocity_error is None else f"{summary.velocity_error:.1%}"
+    print(f"done [{out.name}] {' '.join(overrides)}: stability {summary.stability:.0%}, E_v {ev}")
+    return summary.stability
+
+
+def collect_sweep(sweep_dir: Path, labels: list[str]) -> list[dict[str, Any]]:
+    """One row per sweep job (in job order): its label, status and the summary's key measures."""
+    rows = []
+    for index, label in enumerate(labels):
+        folder = sweep_dir / _job_dirname(index)
+        row: dict[str, Any] = {"run": label, "folder": str(folder)}
+        summary = folder / "summary.json"
+        if summary.is_file():
+            data = json.loads(summary.read_text())
+            row["status"] = "done"
+            row.update({k: data.get(k) for k in SUMMARY_KEYS})
+            row.update({f"reward:{k}": v for k, v in data.get("reward_terms_executed", {}).items()})
+        else:
+            err = folder / "error.txt"
+            row["status"] = "error: " + err.read_text().strip() if err.is_file() else "missing"
+        rows.append(row)
+    return rows
+
+
+def print_comparison(rows: list[dict[str, Any]], sweep_dir: Path) -> None:
+    import csv
+
+    from rich.table import Table
+
+    keys = ["run", "status", *SUMMARY_KEYS, "folder"]
+    extra = sorted({k for r in rows for k in r if k.startswith("reward:")})
+    keys += extra
+    with (sweep_dir / "comparison.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in keys})
+    table = Table(title=f"sweep: {sweep_dir}")
+    shown = ["run", "status", "stability", "velocity_error", "energy_per_meter", "plan_latency_ms_p99", *extra]
+    for k in shown:
+        table.add_column(k.replace("reward:", ""))
+    for r in rows:
+        table.add_row(*[_cell(r.get(k)) for k in shown])
+    console().print(table)
+    _plot(rows, sweep_dir / "comparison.png")
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _plot(rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    done = [r for r in rows if r["status"] == "done"]
+    if not done:
+        return
+    metrics = [m for m in ("stability", "velocity_error", "energy_per_meter", "plan_latency_ms_p99")
+               if any(r.get(m) is not None for r in done)]
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3.2), squeeze=False)
+    labels = [r["run"] for r in done]
+    for ax, m in zip(axes[0], metrics, strict=True):
+        ax.bar(range(len(done)), [r.get(m) or 0.0 for r in done], color="tab:blue")
+        ax.set_title(m)
+        ax.set_xticks(range(len(done)), labels, rotation=60, ha="right", fontsize=7)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
