@@ -1,0 +1,463 @@
+"""Scripted trotting demonstrator for the Go2 env (a stand-in for the paper's PPO demonstrator).
+
+How it walks
+------------
+* A phase clock drives a trot: diagonal pairs FR+RL and FL+RR alternate, each leg in stance for the
+  fraction ``duty`` of the cycle. The clock runs at ``gait_freq`` Hz, faster when the commanded speed
+  would otherwise need strides longer than the legs can reach at the chosen height.
+* Stance feet sweep backwards (in the trunk frame) with the commanded planar velocity and yaw rate,
+  which drives the trunk at the command through the PD stiffness; small integrators on the velocity
+  and yaw-rate errors trim the sweep. Swing feet follow a raised arc (``step_height``) to a
+  Raibert-style foothold ``nominal + v_cmd T_stance / 2 + k_v (v - v_cmd)`` that uses the measured
+  (privileged) base velocity.
+* Analytic leg IK (hip abduction + 2-link planar thigh/calf) turns foot targets into joint angles.
+  Foot targets are expressed in the trunk frame, so the PD stiffness also levels the trunk.
+* Because a Kp = 40 PD sags by centimetres under the robot's weight, the stance legs add feedforward
+  torques ``tau_ff = -J^T f``: the forces ``f`` are the least-squares split, over the stance feet, of
+  a desired trunk wrench (weight, height and horizontal-velocity feedback, roll/pitch stiffness and
+  damping, yaw-rate damping), clipped to a friction pyramid. They are folded into the position target
+  as ``q_target = q_des + (tau_ff + kd qdot_des) / kp``. A slow integrator on the height error
+  removes the remaining sag.
+* Crouched legs hit their limits first: the forward reach is capped by base height (else the knee /
+  thigh touches the ground), footholds shift back, and the swing height is capped so the leg keeps
+  ``min_leg`` m of length (else the calf hits its joint limit).
+* The height and the command are ramped (0.25 m/s; 2 m/s^2, 4 rad/s^2) so a fresh episode first
+  settles to its height, then accelerates.
+
+Diversity knobs (``reset(..., base_height=, step_height=, gait_freq=, duty=, stance_width=,
+foot_x_offset=, action_noise=)``) let a data collector vary the gait per episode;
+:meth:`Demonstrator.sample_params` draws them from the ranges the benchmark validates. Commands outside
+vx in [-1, 1] m/s, vy in [-0.5, 0.5] m/s, yaw rate in [-1, 1] rad/s, or parameters outside ``RANGES``,
+raise DmpcError.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from dmpc.errors import DmpcError
+from dmpc.robots.go2 import constants as C
+
+GRAVITY = 9.81
+COMMAND_LIMITS = np.array([1.0, 0.5, 1.0])  # |vx| m/s, |vy| m/s, |yaw rate| rad/s
+PHASE_OFFSETS = np.array([0.0, 0.5, 0.5, 0.0])  # FR, FL, RR, RL: diagonal pairs in phase
+# Forward reach (m, foot centre ahead of the hip) that keeps the thigh's knee end >= 6 cm above flat
+# ground, by base height (computed with leg_ik; the knee drops as a crouched foot reaches forward).
+KNEE_H = (0.18, 0.20, 0.22, 0.25, 0.27, 0.30)
+KNEE_XMAX = (0.02, 0.035, 0.052, 0.095, 0.152, 0.30)
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Controller constants (tuned on flat ground with benchmarks/bench_demonstrator.py)."""
+
+    height_kp: float = 320.0  # N/m, trunk height error -> vertical force
+    height_kd: float = 120.0  # N s/m, vertical velocity damping
+    height_ki: float = 0.5  # 1/s, integrator on the height error (m of extra leg extension)
+    height_int_max: float = 0.04  # m
+    vel_kp: float = 4.0  # 1/s, horizontal velocity error -> horizontal force (times mass)
+    vel_ki: float = 0.3  # 1/s, velocity-error integrator trimming the stance sweep
+    vel_int_max: float = 0.2  # m/s
+    yaw_ki: float = 0.6  # 1/s, yaw-rate-error integrator trimming the stance sweep
+    yaw_int_max: float = 0.5  # rad/s
+    att_kp: float = 60.0  # N m/rad, roll/pitch stiffness
+    att_kd: float = 3.0  # N m s/rad, roll/pitch damping
+    yaw_kd: float = 2.0  # N m s/rad, yaw-rate tracking moment
+    wrench_reg: float = 1e-4  # Tikhonov term of the force split
+    moment_weight: float = 10.0  # weight of moment rows against force rows in the split
+    friction_ratio: float = 0.6  # |f_xy| <= ratio * f_z
+    stance_kd_ff: float = 0.5  # fraction of kd * qdot_des fed forward on stance legs (1 on swing legs)
+    reach_margin: float = -0.015  # m subtracted from KNEE_XMAX (negative: allow a little more)
+    min_leg: float = 0.14  # m, shortest hip-to-foot height during swing
+    stride_fill: float = 0.8  # fraction of the reachable half-stride a stride may use
+    lateral_stride_weight: float = 1.0  # vy counts this much towards the stride length
+    max_freq: float = 4.5  # Hz
+    touchdown_max: tuple[float, float] = (0.15, 0.08)  # m, foothold deviation bound (x, y)
+    height_ramp: float = 0.25  # m/s
+    command_ramp: tuple[float, float, float] = (2.0, 2.0, 4.0)  # m/s^2, m/s^2, rad/s^2
+
+
+@dataclass
+class DemoParams:
+    """Per-episode gait parameters (defaults shown; accepted values in ``RANGES``)."""
+
+    base_height: float = 0.27  # m, trunk height above the ground
+    step_height: float = 0.08  # m, swing apex above the stance foot height
+    gait_freq: float = 2.5  # Hz, full trot cycles per second
+    duty: float = 0.5  # stance fraction of a cycle
+    stance_width: float = 0.0  # m, extra lateral foot offset (outwards)
+    foot_x_offset: float = -0.02  # m, all footholds shifted forward (negative: backward)
+    action_noise: float = 0.0  # std of Gaussian noise added to the action (action units)
+    kv: float = 0.08  # s, Raibert velocity-feedback gain
+    mass: float = C.TOTAL_MASS  # kg assumed for the weight feedforward (add randomized mass here)
+
+
+# Accepted parameter ranges. benchmarks/bench_demonstrator.py validates the sub-ranges drawn by
+# Demonstrator.sample_params; each bound here was spot-checked with 16-30 random-command 10 s episodes.
+RANGES: dict[str, tuple[float, float]] = {
+    "base_height": (0.18, 0.30),
+    "step_height": (0.03, 0.12),
+    "gait_freq": (2.2, 3.5),
+    "duty": (0.45, 0.65),
+    "stance_width": (0.0, 0.05),
+    "foot_x_offset": (-0.05, 0.02),
+    "action_noise": (0.0, 0.15),
+    "kv": (0.03, 0.3),
+    "mass": (10.0, 25.0),
+}
+
+def make_params(**params: Any) -> DemoParams:
+    """DemoParams from keyword overrides; DmpcError on unknown names or values outside RANGES."""
+    valid = {f.name for f in fields(DemoParams)}
+    for key, val in params.items():
+        if key not in valid:
+            raise DmpcError(f"demonstrator.{key}: unknown parameter; valid: {', '.join(sorted(valid))}")
+        lo, hi = RANGES[key]
+        ok = isinstance(val, (int, float, np.floating, np.integer)) and not isinstance(val, bool)
+        if not (ok and lo <= float(val) <= hi):
+            raise DmpcError(f"demonstrator.{key}: {val!r} is outside the accepted range [{lo}, {hi}]")
+    return DemoParams(**{**asdict(DemoParams()), **{k: float(v) for k, v in params.items()}})
+
+
+def check_command(command: np.ndarray) -> np.ndarray:
+    """The command as a float array; DmpcError when it lies outside the demonstrator's range."""
+    cmd = np.asarray(command, dtype=np.float64).reshape(-1)
+    if cmd.shape != (3,) or not np.all(np.isfinite(cmd)):
+        raise DmpcError(f"command: expected 3 finite numbers (vx, vy, yaw), got {command!r}")
+    bad = np.abs(cmd) > COMMAND_LIMITS + 1e-6
+    if bad.any():
+        name = ("vx", "vy", "yaw")[int(np.argmax(bad))]
+        lim = COMMAND_LIMITS[int(np.argmax(bad))]
+        raise DmpcError(f"command.{name}: {cmd[int(np.argmax(bad))]:g} is outside the demonstrator's range +-{lim:g}")
+    return cmd
+
+
+# ------------------------------------------------------------------------------------------------
+# leg kinematics (all four legs at once; positions are foot centres relative to the hip joint, trunk frame)
+
+
+def leg_fk(q: np.ndarray) -> np.ndarray:
+    """(4, 3) foot positions relative to each hip joint origin, in the trunk frame, for q (12,)."""
+    q = q.reshape(4, 3)
+    a, b, c = q[:, 0], q[:, 1], q[:, 2]
+    l1, l2, d = C.THIGH_LENGTH, C.CALF_LENGTH, C.THIGH_OFFSET_Y
+    x = -l1 * np.sin(b) - l2 * np.sin(b + c)
+    zp = -l1 * np.cos(b) - l2 * np.cos(b + c)
+    y = d * np.cos(a) - zp * np.sin(a)
+    z = d * np.sin(a) + zp * np.cos(a)
+    return np.stack([x, y, z], axis=1)
+
+
+def leg_jacobian(q: np.ndarray) -> np.ndarray:
+    """(4, 3, 3) d foot / d (hip, thigh, calf) per leg, trunk frame."""
+    q = q.reshape(4, 3)
+    a, b, c = q[:, 0], q[:, 1], q[:, 2]
+    l1, l2, d = C.THIGH_LENGTH, C.CALF_LENGTH, C.THIGH_OFFSET_Y
+    zp = -l1 * np.cos(b) - l2 * np.cos(b + c)
+    dx_db = -l1 * np.cos(b) - l2 * np.cos(b + c)
+    dx_dc = -l2 * np.cos(b + c)
+    dzp_db = l1 * np.sin(b) + l2 * np.sin(b + c)
+    dzp_dc = l2 * np.sin(b + c)
+    sa, ca = np.sin(a), np.cos(a)
+    jac = np.zeros((4, 3, 3))
+    jac[:, 0, 1], jac[:, 0, 2] = dx_db, dx_dc
+    jac[:, 1, 0], jac[:, 1, 1], jac[:, 1, 2] = -d * sa - zp * ca, -sa * dzp_db, -sa * dzp_dc
+    jac[:, 2, 0], jac[:, 2, 1], jac[:, 2, 2] = d * ca - zp * sa, ca * dzp_db, ca * dzp_dc
+    return jac
+
+
+def leg_ik(p: np.ndarray) -> np.ndarray:
+    """Joint angles (12,) that put each foot at ``p`` (4, 3) relative to its hip, trunk frame.
+
+    Unreachable targets are projected onto the workspace; the knee always bends backwards.
+    """
+    l1, l2, d = C.THIGH_LENGTH, C.CALF_LENGTH, C.THIGH_OFFSET_Y
+    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+    zp = -np.sqrt(np.maximum(py * py + pz * pz - d * d, 1e-6))
+    a = np.arctan2(pz, py) - np.arctan2(zp, d)
+    a = (a + np.pi) % (2 * np.pi) - np.pi
+    r = np.clip(np.hypot(px, zp), 0.06, l1 + l2 - 1e-3)
+    cos_c = np.clip((r * r - l1 * l1 - l2 * l2) / (2 * l1 * l2), -1.0, 1.0)
+    c = -np.arccos(cos_c)
+    alpha = np.arctan2(-px, -zp)
+    b = alpha - np.arctan2(l2 * np.sin(c), l1 + l2 * np.cos(c))
+    q = np.stack([a, b, c], axis=1).reshape(12)
+    return np.clip(q, C.JOINT_LOWER, C.JOINT_UPPER)
+
+
+def level_rotation(gravity_body: np.ndarray) -> np.ndarray:
+    """Rotation R (trunk -> level yaw-aligned frame) taking the measured gravity direction to -z."""
+    g = np.asarray(gravity_body, dtype=np.float64)
+    g = g / max(float(np.linalg.norm(g)), 1e-9)
+    down = np.array([0.0, 0.0, -1.0])
+    axis = np.cross(g, down)
+    s, c = float(np.linalg.norm(axis)), float(np.dot(g, down))
+    if s < 1e-9:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / s
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * kx + (1 - c) * (kx @ kx)
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+class Demonstrator:
+    """Scripted trot that outputs Go2Env actions.
+
+    ``Demonstrator(config)`` takes the env's :class:`~dmpc.robots.go2.env.Go2Config` (or a dict, or
+    None for defaults) for kp, kd, action scale/clip and control dt. ``reset(env_or_seed, **params)``
+    starts a new episode (params: the fields of :class:`DemoParams`); ``act(obs, info)`` returns the
+    (12,) action. It reads gravity, command and joint angles from ``obs`` and uses the privileged
+    ``info`` keys ``base_lin_vel``, ``base_height`` and (when present) ``domain["added_mass"]``.
+    """
+
+    def __init__(self, config: Any = None, gains: Gains | None = None) -> None:
+        from dmpc.robots.go2.env import Go2Config  # local import: keeps the kinematics importable alone
+
+        if isinstance(config, Go2Config):
+            config = config.model_dump()
+        self.config = Go2Config.coerce(config)
+        self.gains = gains or Gains()
+        self.params = DemoParams()
+        self.rng = np.random.default_rng()
+        self._hip_xy = C.HIP_OFFSETS[:, :2] + np.stack([np.zeros(4), C.THIGH_OFFSET_Y], axis=1)
+        self.reset(None)
+
+    # -- episode ----------------------------------------------------------------------------------
+    def reset(self, env_or_seed: Any = None, **params: Any) -> DemoParams:
+        """Start an episode. ``env_or_seed``: an int seed, a numpy Generator, an env (its ``np_random``
+        seeds the action noise), or None. Unknown or out-of-range parameters raise DmpcError."""
+        if isinstance(env_or_seed, np.random.Generator):
+            self.rng = env_or_seed
+        elif env_or_seed is None or isinstance(env_or_seed, (int, np.integer)):
+            self.rng = np.random.default_rng(env_or_seed)
+        else:
+            src = getattr(getattr(env_or_seed, "unwrapped", env_or_seed), "np_random", None)
+            self.rng = np.random.default_rng(int(src.integers(2**62)) if src is not None else None)
+        self.params = make_params(**params)
+        self._phase = 0.0
+        self._started = False
+        self._in_stance = np.ones(4, dtype=bool)
+        self._foot = np.zeros((4, 2))  # stance foot targets (trunk frame, relative to the trunk origin)
+        self._lift = np.zeros((4, 2))  # swing start positions
+        self._h_ref = self.params.base_height
+        self._cmd_ref = np.zeros(3)
+        self._h_int = 0.0
+        self._v_int = np.zeros(2)
+        self._yaw_int = 0.0
+        self._prev_q_des: np.ndarray | None = None
+        return self.params
+
+    @staticmethod
+    def sample_params(rng: np.random.Generator) -> dict[str, float]:
+        """A random parameter set for diverse data collection (the ranges the benchmark validates)."""
+        return {
+            "base_height": float(rng.uniform(0.18, 0.30)),
+            "step_height": float(rng.uniform(0.05, 0.10)),
+            "gait_freq": float(rng.uniform(2.2, 3.0)),
+            "duty": float(rng.uniform(0.5, 0.6)),
+            "stance_width": float(rng.uniform(0.0, 0.03)),
+            "foot_x_offset": float(rng.uniform(-0.03, -0.01)),
+            "action_noise": float(rng.uniform(0.0, 0.1)),
+        }
+
+    # -- control ------------------------------------------------------------------------------------
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        """The (12,) env action for this control step."""
+        cfg, p, g = self.config, self.params, self.gains
+        dt = cfg.control_dt
+        obs = np.asarray(obs, dtype=np.float64)
+        omega_b, gravity, cmd, q = obs[0:3], obs[3:6], check_command(obs[6:9]), obs[9:21]
+        rot = level_rotation(gravity)  # trunk -> level frame
+        v_lvl = rot @ np.asarray(info["base_lin_vel"], dtype=np.float64)
+        w_lvl = rot @ omega_b
+        height = float(info["base_height"])
+
+        # reference ramps: first settle to the height, then accelerate
+        if not self._started:
+            self._h_ref = float(np.clip(height, *RANGES["base_height"]))
+        self._h_ref += float(np.clip(p.base_height - self._h_ref, -g.height_ramp * dt, g.height_ramp * dt))
+        rate = np.asarray(g.command_ramp) * dt * (1.0 if abs(p.base_height - self._h_ref) < 0.01 else 0.25)
+        self._cmd_ref += np.clip(cmd - self._cmd_ref, -rate, rate)
+        cmd = self._cmd_ref.copy()
+        h_ref = self._h_ref
+
+        # reach limits of a crouched leg -> foothold shift and stride-limited gait frequency
+        x_max = float(np.interp(h_ref, KNEE_H, KNEE_XMAX)) - g.reach_margin
+        x_shift = min(0.0, 0.5 * (x_max - 0.10))
+        half_stride = x_max - x_shift
+        foot_speed = abs(cmd[0]) + g.lateral_stride_weight * abs(cmd[1]) + 0.25 * abs(cmd[2])
+        freq = max(p.gait_freq, foot_speed * p.duty / (2.0 * g.stride_fill * half_stride))
+        freq = float(min(freq, max(g.max_freq, p.gait_freq)))
+        t_stance = p.duty / freq
+        nominal = self._hip_xy.copy()
+        nominal[:, 0] += p.foot_x_offset + x_shift
+        nominal[:, 1] += np.sign(C.THIGH_OFFSET_Y) * p.stance_width
+
+        # velocity / yaw-rate integrators trim the commanded stance sweep
+        self._v_int = np.clip(self._v_int + g.vel_ki * (cmd[:2] - v_lvl[:2]) * dt, -g.vel_int_max, g.vel_int_max)
+        self._yaw_int = float(
+            np.clip(self._yaw_int + g.yaw_ki * (cmd[2] - w_lvl[2]) * dt, -g.yaw_int_max, g.yaw_int_max)
+        )
+        v_sweep, yaw_sweep = cmd[:2] + self._v_int, cmd[2] + self._yaw_int
+
+        def twist(xy: np.ndarray) -> np.ndarray:
+            """Velocity of trunk-fixed points xy (n, 2) under the sweep twist."""
+            return v_sweep[None, :] + yaw_sweep * np.stack([-xy[:, 1], xy[:, 0]], axis=1)
+
+        if not self._started:
+            self._foot = nominal.copy()
+            self._started = True
+
+        self._phase = (self._phase + freq * dt) % 1.0
+        phase = (self._phase + PHASE_OFFSETS) % 1.0
+        stance = phase < p.duty
+        swing_s = np.clip((phase - p.duty) / (1.0 - p.duty), 0.0, 1.0)
+
+        touchdown = nominal + twist(nominal) * (0.5 * t_stance) + p.kv * (v_lvl[None, :2] - cmd[None, :2])
+        td_max = np.asarray(g.touchdown_max)
+        touchdown = nominal + np.clip(touchdown - nominal, -td_max, td_max)
+
+        foot_z = -(h_ref - C.FOOT_RADIUS)
+        step_h = max(min(p.step_height, -foot_z - g.min_leg), 0.02)
+        xy = np.zeros((4, 2))
+        z = np.full(4, foot_z)
+        for i in range(4):
+            if stance[i]:
+                if not self._in_stance[i]:
+                    self._foot[i] = touchdown[i]
+                else:
+                    self._foot[i] -= twist(self._foot[i : i + 1])[0] * dt
+                xy[i] = self._foot[i]
+            else:
+                if self._in_stance[i]:
+                    self._lift[i] = self._foot[i]
+                s = swing_s[i]
+                xy[i] = self._lift[i] + (touchdown[i] - self._lift[i]) * (s * s * (3.0 - 2.0 * s))
+                z[i] += step_h * math.sin(math.pi * s)
+            self._in_stance[i] = stance[i]
+
+        self._h_int = float(np.clip(self._h_int + g.height_ki * (h_ref - height) * dt, -g.height_int_max,
+                                    g.height_int_max))
+        z -= self._h_int
+        xy[:, 0] = np.clip(xy[:, 0], C.HIP_OFFSETS[:, 0] - 0.2, C.HIP_OFFSETS[:, 0] + x_max)
+        xy[:, 1] = np.clip(xy[:, 1], nominal[:, 1] - 0.1, nominal[:, 1] + 0.1)
+        q_des = leg_ik(np.concatenate([xy, z[:, None]], axis=1) - C.HIP_OFFSETS)
+
+        mass = p.mass + float(info.get("domain", {}).get("added_mass", 0.0))  # privileged randomized mass
+        forces = self._stance_forces(stance, q, rot, gravity, v_lvl, w_lvl, height, h_ref, cmd, mass)
+        tau_ff = -np.einsum("lij,li->lj", leg_jacobian(q_des), forces @ rot).reshape(12)
+        qd_des = np.zeros(12) if self._prev_q_des is None else (q_des - self._prev_q_des) / dt
+        self._prev_q_des = q_des
+        kd_ff = np.where(np.repeat(stance, 3), g.stance_kd_ff, 1.0) * cfg.kd * qd_des
+        target = q_des + (tau_ff + kd_ff) / max(cfg.kp, 1e-6)
+
+        action = (target - C.NOMINAL_Q) / cfg.action_scale
+        if p.action_noise > 0:
+            action = action + self.rng.normal(0.0, p.action_noise, size=12)
+        return np.clip(action, -cfg.action_clip, cfg.action_clip).astype(np.float32)
+
+    def _stance_forces(
+        self, stance: np.ndarray, q: np.ndarray, rot: np.ndarray, gravity: np.ndarray, v_lvl: np.ndarray,
+        w_lvl: np.ndarray, height: float, h_ref: float, cmd: np.ndarray, mass: float,
+    ) -> np.ndarray:
+        """(4, 3) ground forces on the stance feet (level frame) realising the desired trunk wrench."""
+        g = self.gains
+        forces = np.zeros((4, 3))
+        idx = np.flatnonzero(stance)
+        if idx.size == 0:
+            return forces
+        g_unit = gravity / max(float(np.linalg.norm(gravity)), 1e-9)
+        tilt = np.cross(g_unit, np.array([0.0, 0.0, -1.0]))  # rotation vector trunk -> level (small angles)
+        wrench = np.zeros(6)
+        wrench[:2] = mass * g.vel_kp * (cmd[:2] - v_lvl[:2])
+        wrench[2] = mass * GRAVITY + g.height_kp * (h_ref - height) - g.height_kd * v_lvl[2]
+        wrench[3:5] = -g.att_kp * tilt[:2] - g.att_kd * w_lvl[:2]
+        wrench[5] = g.yaw_kd * (cmd[2] - w_lvl[2])
+        feet = (leg_fk(q) + C.HIP_OFFSETS) @ rot.T  # measured foot positions, level frame
+        amat = np.zeros((6, 3 * idx.size))
+        for k, leg in enumerate(idx):
+            r = feet[leg]
+            amat[0:3, 3 * k : 3 * k + 3] = np.eye(3)
+            amat[3:6, 3 * k : 3 * k + 3] = np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
+        wts = np.array([1.0, 1.0, 1.0, g.moment_weight, g.moment_weight, g.moment_weight]) ** 2
+        lhs = amat.T @ (wts[:, None] * amat) + g.wrench_reg * np.eye(3 * idx.size)
+        sol = np.linalg.solve(lhs, amat.T @ (wts * wrench)).reshape(-1, 3)
+        sol[:, 2] = np.maximum(sol[:, 2], 0.0)
+        lim = g.friction_ratio * sol[:, 2:3]
+        sol[:, :2] = np.clip(sol[:, :2], -lim, lim)
+        forces[idx] = sol
+        return forces
+
+
+class BatchedDemonstrator:
+    """One :class:`Demonstrator` per env of a :class:`~dmpc.robots.go2.env.Go2VecEnv`.
+
+    ``act(obs (N, 45), infos)`` takes the vec env's stacked infos and returns (N, 12). After a step in
+    which env ``i`` finished (``infos["_final"][i]``), call ``reset_index(i, ...)`` before the next act.
+    """
+
+    def __init__(self, num_envs: int, config: Any = None, gains: Gains | None = None) -> None:
+        self.demos = [Demonstrator(config, gains) for _ in range(int(num_envs))]
+
+    def reset(self, seeds: list[int | None] | None = None, params: list[dict[str, Any]] | None = None) -> None:
+        n = len(self.demos)
+        seeds = seeds if seeds is not None else [None] * n
+        params = params if params is not None else [{}] * n
+        for demo, seed, prm in zip(self.demos, seeds, params, strict=True):
+            demo.reset(seed, **prm)
+
+    def reset_index(self, i: int, seed: int | None = None, **params: Any) -> None:
+        self.demos[i].reset(seed, **params)
+
+    def act(self, obs: np.ndarray, infos: dict[str, Any]) -> np.ndarray:
+        out = np.zeros((len(self.demos), C.ACTION_DIM), dtype=np.float32)
+        for i, demo in enumerate(self.demos):
+            row: dict[str, Any] = {
+                "base_lin_vel": infos["base_lin_vel"][i], "base_height": float(infos["base_height"][i])
+            }
+            if "domain" in infos:
+                row["domain"] = {"added_mass": float(infos["domain"]["added_mass"][i])}
+            out[i] = demo.act(obs[i], row)
+        return out
+
+
+def run_episode(
+    env: Any, demo: Demonstrator, command: Any, *, seconds: float | None = None, seed: int | None = None,
+    **params: Any,
+) -> dict[str, Any]:
+    """Roll one episode with a fixed command; returns fall flag, steps, mean velocities and distance."""
+    cmd = check_command(command)
+    obs, info = env.reset(seed=seed, options={"command": cmd})
+    demo.reset(seed, **params)
+    base = env.unwrapped if hasattr(env, "unwrapped") else env
+    steps = int(round((seconds if seconds is not None else base.config.episode_length_s) / base.config.control_dt))
+    start = info["base_pos"].copy()
+    vel, yaw_rate, heights = [], [], []
+    fell = False
+    n = 0
+    for n in range(1, steps + 1):  # noqa: B007
+        obs, _, terminated, truncated, info = env.step(demo.act(obs, info))
+        vel.append(info["base_lin_vel"][:2])
+        yaw_rate.append(info["base_ang_vel"][2])
+        heights.append(info["base_height"])
+        if terminated:
+            fell = True
+            break
+        if truncated:
+            break
+    skip = min(len(vel) // 4, int(1.0 / base.config.control_dt))  # ignore the first second
+    v = np.asarray(vel[skip:]) if vel[skip:] else np.zeros((1, 2))
+    return {
+        "fell": fell,
+        "steps": n,
+        "mean_vel": v.mean(axis=0),
+        "mean_yaw_rate": float(np.mean(yaw_rate[skip:])) if yaw_rate[skip:] else 0.0,
+        "mean_height": float(np.mean(heights[skip:])) if heights[skip:] else 0.0,
+        "displacement": info["base_pos"] - start,
+    }

@@ -1,0 +1,603 @@
+"""Go2 locomotion env: MuJoCo physics, PD in Python, 50 Hz control, commands, pushes, randomization.
+
+Observation (45, float32, physical units, no scaling), in this order:
+    base angular velocity (3, body frame, rad/s), projected gravity (3, body frame, unit vector),
+    command (3: vx, vy m/s, yaw rate rad/s), q (12, ABSOLUTE joint positions, rad), qdot (12, rad/s),
+    previous action (12).
+The proprioceptive blocks (angular velocity, gravity, q, qdot) are delayed by the episode's latency
+(a ring buffer of physics substeps); command and previous action are not.
+
+Action (12, float32): joint-position offsets from the nominal pose in units of ``action_scale`` rad
+(0.25 by default), clipped to ``[-action_clip, action_clip]`` (6, i.e. at most 1.5 rad).
+The PD torque ``clip(strength * (kp (target - q) - kd qdot), +-limits)`` is recomputed at every physics
+substep, so the reported torque is exactly the applied one.
+
+``info`` (privileged, undelayed, float64): ``state`` (48, the dmpc state vector of
+:func:`dmpc.robots.go2.constants.layout`), ``action`` (12, the clipped action applied in the step that
+produced this info, zeros after reset; equal to ``state``'s ``prev_action``), ``base_height`` (m above
+the ground under the trunk), ``base_pos`` (3, world), ``base_quat`` (4, w x y z), ``base_lin_vel``
+(3, body frame), ``base_ang_vel`` (3, body frame), ``joint_torque`` (12, N m, mean over the step's
+substeps), ``foot_pos`` (4x3, world), ``foot_contact`` (4 bool), ``mech_power`` (W, mean over the
+substeps of sum_j |tau_j qdot_j|), ``command`` (3), ``time`` (s), ``domain`` (the episode's
+randomized parameters). ``foot_contact`` and the contact-based fall test use the contacts MuJoCo found
+at the start of the step's last substep (one substep old); positions and velocities are current.
+
+A dataset row for step t is ``concat(info_t["state"], a_t)`` where ``a_t`` is the action then sent to
+``step`` (which equals ``info_{t+1}["action"]``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar, Literal
+
+import gymnasium
+import mujoco
+import numpy as np
+import pydantic
+from pydantic_core import PydanticCustomError
+
+from dmpc.errors import DmpcError
+from dmpc.robots.go2 import constants as C
+from dmpc.robots.go2 import randomization as R
+from dmpc.robots.go2.randomization import RandomizationConfig, Range, StrictModel
+
+Vec3 = tuple[float, float, float]
+Segment = tuple[float, float, float, float]  # (duration_s, vx, vy, yaw_rate)
+
+# The paper's omni-directional deployment test: forward, then forward while turning, then backward.
+PAPER_SCHEDULE: tuple[Segment, ...] = ((3.0, 0.8, 0.0, 0.0), (3.0, 0.5, 0.0, 1.0), (3.0, -0.8, 0.0, 0.0))
+
+
+class CommandConfig(StrictModel):
+    """Velocity command: ``fixed`` value, ``random`` (one sample per episode) or a ``schedule``.
+
+    A schedule is a list of ``(duration_s, vx, vy, yaw_rate)`` segments; after the last segment its
+    command is held.
+    """
+
+    section: ClassVar[str] = "command"
+
+    mode: Literal["fixed", "random", "schedule"] = "fixed"
+    value: Vec3 = (0.5, 0.0, 0.0)
+    vx: Range = (-1.0, 1.0)
+    vy: Range = (-0.5, 0.5)
+    yaw: Range = (-1.0, 1.0)
+    schedule: list[Segment] = list(PAPER_SCHEDULE)
+
+    @pydantic.field_validator("vx", "vy", "yaw")
+    @classmethod
+    def _range(cls, value: Range) -> Range:
+        return R._check_range(value)  # type: ignore[return-value]
+
+    @pydantic.field_validator("schedule")
+    @classmethod
+    def _schedule(cls, value: list[Segment]) -> list[Segment]:
+        for seg in value:
+            if not seg[0] > 0:
+                raise PydanticCustomError("schedule", "segment durations must be positive, got {d}", {"d": seg[0]})
+        return value
+
+    @pydantic.model_validator(mode="after")
+    def _nonempty(self) -> CommandConfig:
+        if self.mode == "schedule" and not self.schedule:
+            raise ValueError("mode 'schedule' needs at least one segment in 'schedule'")
+        return self
+
+    def at(self, t: float) -> np.ndarray:
+        """Scheduled command at time ``t`` (s) since reset."""
+        acc = 0.0
+        for dur, vx, vy, yaw in self.schedule:
+            acc += dur
+            if t < acc - 1e-9:
+                return np.array([vx, vy, yaw])
+        return np.array(self.schedule[-1][1:])
+
+
+class PushConfig(StrictModel):
+    """External pushes: at each time in ``times_s`` the base velocity jumps by ``speed`` along ``direction``.
+
+    ``direction`` is (x, y) in the heading frame (yaw-aligned; (0, 1) pushes the robot to its left) or
+    in the world frame (``frame: world``).
+    """
+
+    section: ClassVar[str] = "push"
+
+    times_s: list[float] = []
+    speed: float = pydantic.Field(0.5, ge=0.0)
+    direction: tuple[float, float] = (0.0, 1.0)
+    frame: Literal["heading", "world"] = "heading"
+
+    @pydantic.field_validator("direction")
+    @classmethod
+    def _dir(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if math.hypot(*value) < 1e-9:
+            raise PydanticCustomError("direction", "direction must be a non-zero (x, y) vector", {})
+        return value
+
+    @pydantic.field_validator("times_s")
+    @classmethod
+    def _times(cls, value: list[float]) -> list[float]:
+        if any(t < 0 for t in value):
+            raise PydanticCustomError("times", "push times must be non-negative", {})
+        return sorted(value)
+
+
+class Go2Config(StrictModel):
+    """Everything that defines a Go2 env. Unknown keys are refused (extra='forbid')."""
+
+    section: ClassVar[str] = ""
+
+    kp: float = pydantic.Field(C.DEFAULT_KP, ge=0.0)
+    kd: float = pydantic.Field(C.DEFAULT_KD, ge=0.0)
+    action_scale: float = pydantic.Field(C.ACTION_SCALE, gt=0.0)
+    action_clip: float = pydantic.Field(C.ACTION_CLIP, gt=0.0)
+    control_dt: float = pydantic.Field(C.CONTROL_DT, gt=0.0)
+    sim_dt: float = pydantic.Field(C.SIM_DT, gt=0.0, le=0.01)
+    episode_length_s: float = pydantic.Field(20.0, gt=0.0)
+    terrain: Literal["flat", "slope", "rough"] = "flat"
+    slope_deg: float = pydantic.Field(10.0, ge=0.0, le=30.0)
+    rough_height: float = pydantic.Field(0.04, ge=0.0, le=0.15)
+    terrain_seed: int = 0
+    friction: float = pydantic.Field(1.0, ge=R.FRICTION_FLOOR)  # nominal sliding friction
+    latency_s: float = pydantic.Field(0.0, ge=0.0, le=0.2)  # nominal proprioceptive latency
+    command: CommandConfig = CommandConfig()
+    push: PushConfig = PushConfig()
+    randomization: RandomizationConfig = RandomizationConfig()
+    min_base_height: float = pydantic.Field(0.10, ge=0.0)  # fall if the trunk gets lower (m above ground)
+    max_tilt: float = pydantic.Field(1.0, gt=0.0, le=math.pi)  # fall if the trunk tilts more (rad)
+    terminate_on_contact: bool = True  # fall if trunk, head, a hip or a thigh touches the ground
+    tracking_sigma: float = pydantic.Field(0.25, gt=0.0)
+    reward_lin: float = 1.0
+    reward_yaw: float = 0.5
+    reward_alive: float = 0.2
+
+    @pydantic.model_validator(mode="after")
+    def _timing(self) -> Go2Config:
+        ratio = self.control_dt / self.sim_dt
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(f"sim_dt {self.sim_dt} must divide control_dt {self.control_dt} into whole substeps")
+        return self
+
+    @property
+    def decimation(self) -> int:
+        return int(round(self.control_dt / self.sim_dt))
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.episode_length_s / self.control_dt))
+
+
+# ------------------------------------------------------------------------------------------------
+# model
+
+
+def _rough_heights(nrow: int, ncol: int, seed: int) -> np.ndarray:
+    """Smooth random bumps in [0, 1] (nrow x ncol), tapered to 0 at the edges of the patch."""
+    rng = np.random.default_rng(seed)
+    coarse = rng.uniform(0.0, 1.0, size=(nrow // 4 + 2, ncol // 4 + 2))
+    yi = np.linspace(0, coarse.shape[0] - 1.001, nrow)
+    xi = np.linspace(0, coarse.shape[1] - 1.001, ncol)
+    y0, x0 = np.floor(yi).astype(int), np.floor(xi).astype(int)
+    fy, fx = (yi - y0)[:, None], (xi - x0)[None, :]
+    c = coarse
+    h = (
+        c[y0][:, x0] * (1 - fy) * (1 - fx)
+        + c[y0 + 1][:, x0] * fy * (1 - fx)
+        + c[y0][:, x0 + 1] * (1 - fy) * fx
+        + c[y0 + 1][:, x0 + 1] * fy * fx
+    )
+    h += 0.25 * rng.uniform(-1.0, 1.0, size=h.shape)  # fine roughness
+    h = np.clip(h, 0.0, None)
+    taper_r = np.minimum(np.arange(nrow), np.arange(nrow)[::-1]) / 8.0
+    taper_c = np.minimum(np.arange(ncol), np.arange(ncol)[::-1]) / 8.0
+    h *= np.clip(taper_r, 0, 1)[:, None] * np.clip(taper_c, 0, 1)[None, :]
+    return h / max(float(h.max()), 1e-9)
+
+
+def build_model(config: Go2Config | None = None) -> mujoco.MjModel:
+    """Compile go2.xml with the config's timestep and terrain.
+
+    * ``slope``: a ramp rising ``slope_deg`` over 3 m (along the ramp) from x = 1 m, a 3 m plateau, and
+      the same ramp back down.
+    * ``rough``: an 8 m x 6 m height field (x 1..9 m) of smooth bumps up to ``rough_height``.
+    Both are 4-6 m wide and centred on y = 0; the robot starts at the origin on flat ground.
+    """
+    cfg = config or Go2Config()
+    spec = mujoco.MjSpec.from_file(str(C.XML_PATH))
+    spec.option.timestep = cfg.sim_dt
+    wb = spec.worldbody
+    ground = {"contype": 0, "conaffinity": 1, "group": 0, "condim": 3}
+    if cfg.terrain == "slope":
+        th = math.radians(cfg.slope_deg)
+        length, thick, x0 = 3.0, 0.05, 1.0
+        top = length * math.sin(th)
+        cx = x0 + 0.5 * length * math.cos(th) + thick * math.sin(th)
+        cz = 0.5 * top - thick * math.cos(th)
+        wb.add_geom(
+            name="slope", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.5 * length + 0.02, 2.0, thick],
+            pos=[cx, 0.0, cz], quat=[math.cos(-th / 2), 0.0, math.sin(-th / 2), 0.0], material="terrain", **ground,
+        )
+        x1 = x0 + length * math.cos(th)
+        wb.add_geom(
+            name="plateau", type=mujoco.mjtGeom.mjGEOM_BOX, size=[1.5, 2.0, 0.5 * top],
+            pos=[x1 + 1.5, 0.0, 0.5 * top], material="terrain", **ground,
+        )
+        x2 = x1 + 3.0  # mirrored ramp back down to the floor
+        wb.add_geom(
+            name="slope_down", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.5 * length + 0.02, 2.0, thick],
+            pos=[x1 + x2 - cx, 0.0, cz], quat=[math.cos(th / 2), 0.0, math.sin(th / 2), 0.0],
+            material="terrain", **ground,
+        )
+    elif cfg.terrain == "rough":
+        nrow, ncol, rx, ry = 120, 160, 4.0, 3.0
+        data = _rough_heights(nrow, ncol, cfg.terrain_seed)
+        spec.add_hfield(
+            name="rough", size=[rx, ry, max(cfg.rough_height, 1e-4), 0.05], nrow=nrow, ncol=ncol,
+            userdata=data.ravel().tolist(),
+        )
+        wb.add_geom(
+            name="rough", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="rough", pos=[5.0, 0.0, 0.0],
+            material="terrain", **ground,
+        )
+    return spec.compile()
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# env
+
+
+class Go2Env(gymnasium.Env):
+    """Go2 velocity-command locomotion. See the module docstring for spaces, info and conventions.
+
+    ``Go2Env(config)`` takes a :class:`Go2Config`, a dict, or keyword overrides
+    (``Go2Env(terrain="slope", kp=30)``). ``reset(options={"command": (vx, vy, yaw)})`` fixes the
+    command for that episode; :meth:`set_command` changes it mid-episode.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "render_fps": 50}
+
+    def __init__(self, config: Go2Config | dict[str, Any] | None = None, render_mode: str | None = None,
+                 **overrides: Any) -> None:
+        super().__init__()
+        if render_mode is not None:
+            raise DmpcError(f"render_mode: Go2Env renders through dmpc.robots.go2.render, got {render_mode!r}")
+        if isinstance(config, Go2Config):
+            config = config.model_dump()
+        base = dict(config or {})
+        base.update(overrides)
+        self.config: Go2Config = Go2Config.coerce(base)
+        cfg = self.config
+        self.render_mode = None
+        self.model = build_model(cfg)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._trunk = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "trunk")
+        self._nominal_model = R.NominalModel.save(m, self._trunk)
+        self._foot_sites = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in C.FOOT_NAMES])
+        foot_geoms = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in C.FOOT_NAMES]
+        self._foot_geoms = np.array(foot_geoms)
+        self._foot_of_geom = np.full(m.ngeom, -1)
+        self._foot_of_geom[self._foot_geoms] = np.arange(4)
+        self._is_ground = m.geom_group == 0
+        self._is_fall = np.zeros(m.ngeom, dtype=bool)
+        self._is_fall[[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in C.FALL_GEOMS]] = True
+        self._ray_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)
+        self._ray_geomid = np.zeros(1, dtype=np.int32)
+        self._limits = np.asarray(C.TORQUE_LIMITS)
+        self._decimation = cfg.decimation
+        self.action_space = gymnasium.spaces.Box(-cfg.action_clip, cfg.action_clip, (C.ACTION_DIM,), np.float32)
+        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (C.OBS_DIM,), np.float32)
+        self.layout = C.layout()
+        self.params = R.DomainParams(friction=cfg.friction, latency_s=cfg.latency_s)
+        self._command = np.zeros(3)
+        self._command_override: np.ndarray | None = None
+        self._prev_action = np.zeros(12)
+        self._steps = 0
+        self._push_next = 0
+        self._torque = np.zeros(12)
+        self._power = 0.0
+        self._delay = 0
+        self._buf = np.zeros((1, 30))
+        self._buf_ptr = 0
+        self._needs_reset = True
+
+    # -- public helpers -------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def command(self) -> np.ndarray:
+        return self._command.copy()
+
+    def set_command(self, vx: float, vy: float = 0.0, yaw: float = 0.0) -> None:
+        """Fix the command from now on (overrides the config's mode until the next reset)."""
+        self._command_override = np.array([vx, vy, yaw], dtype=np.float64)
+        self._command = self._command_override.copy()
+
+    # -- gymnasium API --------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        options = dict(options or {})
+        cmd_opt = options.pop("command", None)
+        if options:
+            raise DmpcError(f"reset options: unknown key '{next(iter(options))}'; valid: command")
+        cfg, m, d, rng = self.config, self.model, self.data, self.np_random
+
+        self.params = R.sample(cfg.randomization, rng, friction=cfg.friction, latency_s=cfg.latency_s)
+        mujoco.mj_resetData(m, d)
+        R.apply(m, d, self._nominal_model, self.params)
+        mujoco.mj_resetData(m, d)
+
+        q0 = np.clip(C.NOMINAL_Q * self.params.init_joint_scale, C.JOINT_LOWER, C.JOINT_UPPER)
+        d.qpos[:3] = 0.0
+        d.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+        d.qpos[7:] = q0
+        mujoco.mj_kinematics(m, d)
+        lift = -np.inf
+        for site in self._foot_sites:
+            p = d.site_xpos[site]
+            ground = self._ground_height(p + np.array([0.0, 0.0, 1.0]))
+            lift = max(lift, ground - (p[2] - C.FOOT_RADIUS))
+        d.qpos[2] = lift + 0.002
+        mujoco.mj_forward(m, d)
+
+        self._command_override = None
+        if cmd_opt is not None:
+            cmd = np.asarray(cmd_opt, dtype=np.float64).reshape(-1)
+            if cmd.shape != (3,) or not np.all(np.isfinite(cmd)):
+                raise DmpcError(f"reset options: 'command' must be 3 finite numbers (vx, vy, yaw), got {cmd_opt!r}")
+            self._command_override = cmd
+        if cfg.command.mode == "random":
+            c = cfg.command
+            self._random_command = np.array([R._uniform(rng, c.vx), R._uniform(rng, c.vy), R._uniform(rng, c.yaw)])
+        self._update_command()
+
+        self._prev_action = np.zeros(12)
+        self._steps = 0
+        self._push_next = 0
+        self._torque = np.zeros(12)
+        self._power = 0.0
+        self._delay = int(round(self.params.latency_s / cfg.sim_dt))
+        self._buf = np.zeros((self._delay + 1, 30))
+        self._write_proprio(self._buf[0])
+        self._buf[1:] = self._buf[0]
+        self._buf_ptr = 0
+        self._needs_reset = False
+        return self._obs(), self._info(np.zeros(12))
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self._needs_reset:
+            raise DmpcError("Go2Env.step: call reset() first (the episode has not started or has ended)")
+        cfg, m, d = self.config, self.model, self.data
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(12), -cfg.action_clip, cfg.action_clip)
+        if not np.all(np.isfinite(a)):
+            raise DmpcError("Go2Env.step: action contains NaN or inf")
+        target = C.NOMINAL_Q + cfg.action_scale * a
+        gain = self.params.motor_strength
+        kp_t, kd_g = gain * cfg.kp, gain * cfg.kd
+        lo, hi = -self._limits, self._limits
+        qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
+        torque_sum = np.zeros(12)
+        power_sum = 0.0
+        push_times = cfg.push.times_s
+        buffered = self._delay > 0
+        for _ in range(self._decimation):
+            if self._push_next < len(push_times) and d.time >= push_times[self._push_next] - 1e-9:
+                self._apply_push()
+                self._push_next += 1
+            qd = qvel[6:]
+            tau = np.minimum(np.maximum(kp_t * (target - qpos[7:]) - kd_g * qd, lo), hi)
+            ctrl[:] = tau
+            torque_sum += tau
+            power_sum += float(np.dot(np.abs(tau), np.abs(qd)))
+            mujoco.mj_step(m, d)
+            if buffered:
+                self._buf_ptr = (self._buf_ptr + 1) % self._buf.shape[0]
+                self._write_proprio(self._buf[self._buf_ptr])
+        if not buffered:
+            self._write_proprio(self._buf[0])
+        self._torque = torque_sum / self._decimation
+        self._power = power_sum / self._decimation
+        self._prev_action = a
+        self._steps += 1
+        mujoco.mj_kinematics(m, d)
+        self._update_command()
+
+        obs = self._obs()
+        info = self._info(a)
+        terminated = self._fallen(info)
+        truncated = (not terminated) and self._steps >= cfg.max_steps
+        reward = 0.0 if terminated else self._reward(info)
+        self._needs_reset = terminated or truncated
+        return obs, reward, terminated, truncated, info
+
+    # -- internals -------------------------------------------------------------------------------
+    def _update_command(self) -> None:
+        c = self.config.command
+        if self._command_override is not None:
+            self._command = self._command_override.copy()
+        elif c.mode == "fixed":
+            self._command = np.array(c.value, dtype=np.float64)
+        elif c.mode == "random":
+            self._command = self._random_command.copy()
+        else:
+            self._command = c.at(self.data.time)
+
+    def _apply_push(self) -> None:
+        p = self.config.push
+        dx, dy = np.asarray(p.direction) / math.hypot(*p.direction)
+        if p.frame == "heading":
+            w, x, y, z = self.data.qpos[3:7]
+            yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            c, s = math.cos(yaw), math.sin(yaw)
+            dx, dy = c * dx - s * dy, s * dx + c * dy
+        self.data.qvel[0] += p.speed * dx
+        self.data.qvel[1] += p.speed * dy
+
+    def _rot(self) -> np.ndarray:
+        return _quat_to_mat(self.data.qpos[3:7])
+
+    def _write_proprio(self, row: np.ndarray) -> None:
+        """Write (angular velocity, projected gravity, q, qdot) of the current state into ``row`` (30,)."""
+        d = self.data
+        w, x, y, z = d.qpos[3:7]
+        row[0:3] = d.qvel[3:6]
+        row[3] = -2.0 * (x * z - w * y)
+        row[4] = -2.0 * (y * z + w * x)
+        row[5] = -(1.0 - 2.0 * (x * x + y * y))
+        row[6:18] = d.qpos[7:]
+        row[18:30] = d.qvel[6:]
+
+    def _obs(self) -> np.ndarray:
+        delayed = self._buf[(self._buf_ptr - self._delay) % self._buf.shape[0]]
+        return np.concatenate(
+            [delayed[0:3], delayed[3:6], self._command, delayed[6:18], delayed[18:30], self._prev_action]
+        ).astype(np.float32)
+
+    def _ground_height(self, point: np.ndarray) -> float:
+        dist = mujoco.mj_ray(self.model, self.data, point, np.array([0.0, 0.0, -1.0]), self._ray_group, 1, -1,
+                             self._ray_geomid)
+        return float(point[2] - dist) if dist >= 0 else 0.0
+
+    def _contacts(self) -> tuple[np.ndarray, bool]:
+        d = self.data
+        feet = np.zeros(4, dtype=bool)
+        if d.ncon == 0:
+            return feet, False
+        g = d.contact.geom[: d.ncon]
+        g1, g2 = g[:, 0], g[:, 1]
+        on_ground = self._is_ground[g1] | self._is_ground[g2]
+        other = np.where(self._is_ground[g1], g2, g1)[on_ground]
+        idx = self._foot_of_geom[other]
+        feet[idx[idx >= 0]] = True
+        return feet, bool(self._is_fall[other].any())
+
+    def _info(self, action: np.ndarray) -> dict[str, Any]:
+        d = self.data
+        rot = self._rot()
+        lin_b = rot.T @ d.qvel[0:3]
+        ang_b = d.qvel[3:6].copy()
+        grav = -rot[2, :]
+        q, qd = d.qpos[7:].copy(), d.qvel[6:].copy()
+        state = np.concatenate([lin_b, ang_b, grav, self._command, q, qd, self._prev_action])
+        feet, fall_contact = self._contacts()
+        self._fall_contact = fall_contact
+        base = d.qpos[0:3].copy()
+        return {
+            "state": state,
+            "action": np.array(action, dtype=np.float64),
+            "base_height": float(base[2] - self._ground_height(base)),
+            "base_pos": base,
+            "base_quat": d.qpos[3:7].copy(),
+            "base_lin_vel": lin_b,
+            "base_ang_vel": ang_b,
+            "joint_torque": self._torque.copy(),
+            "foot_pos": d.site_xpos[self._foot_sites].copy(),
+            "foot_contact": feet,
+            "mech_power": float(self._power),
+            "command": self._command.copy(),
+            "time": float(d.time),
+            "domain": self.params.as_dict(),
+        }
+
+    def _fallen(self, info: dict[str, Any]) -> bool:
+        cfg = self.config
+        if not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))):
+            return True
+        if info["base_height"] < cfg.min_base_height:
+            return True
+        if info["state"][8] > -math.cos(cfg.max_tilt):  # gravity z in the body frame
+            return True
+        return bool(cfg.terminate_on_contact and self._fall_contact)
+
+    def _reward(self, info: dict[str, Any]) -> float:
+        cfg = self.config
+        v, w, c = info["base_lin_vel"], info["base_ang_vel"], self._command
+        lin = math.exp(-float(((v[:2] - c[:2]) ** 2).sum()) / cfg.tracking_sigma)
+        yaw = math.exp(-float((w[2] - c[2]) ** 2) / cfg.tracking_sigma)
+        return cfg.reward_lin * lin + cfg.reward_yaw * yaw + cfg.reward_alive
+
+
+# ------------------------------------------------------------------------------------------------
+# batched
+
+
+class Go2VecEnv:
+    """``num_envs`` independent :class:`Go2Env` stepped in a plain loop (measured faster than
+    ``mujoco.rollout`` here, because the PD law must run between substeps; see benchmarks/bench_env.py).
+
+    ``step(actions (N, 12))`` returns ``obs (N, 45) float32, rewards (N,), terminated (N,), truncated
+    (N,), infos`` where ``infos`` maps each info key to an array stacked over envs. Finished envs reset
+    in the same step: their row of ``obs``/``infos`` is the new episode's first one, and the last
+    observation and state of the finished episode are in ``infos["final_obs"]``, ``infos["final_state"]``
+    (rows valid where ``infos["_final"]`` is True).
+    """
+
+    def __init__(self, num_envs: int, config: Go2Config | dict[str, Any] | None = None, *,
+                 seed: int | None = None, **overrides: Any) -> None:
+        if int(num_envs) < 1:
+            raise DmpcError(f"num_envs: must be at least 1, got {num_envs}")
+        self.num_envs = int(num_envs)
+        self.envs = [Go2Env(config, **overrides) for _ in range(self.num_envs)]
+        self.config = self.envs[0].config
+        self.single_observation_space = self.envs[0].observation_space
+        self.single_action_space = self.envs[0].action_space
+        self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.layout = C.layout()
+        self._seed = seed
+
+    @staticmethod
+    def _stack(infos: list[dict[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key in infos[0]:
+            if key == "domain":
+                out[key] = {k: np.stack([np.asarray(i[key][k]) for i in infos]) for k in infos[0][key]}
+            else:
+                out[key] = np.stack([np.asarray(i[key]) for i in infos])
+        return out
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        seed = self._seed if seed is None else seed
+        results = [
+            env.reset(seed=None if seed is None else seed + i, options=options) for i, env in enumerate(self.envs)
+        ]
+        return np.stack([r[0] for r in results]), self._stack([r[1] for r in results])
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs, C.ACTION_DIM):
+            raise DmpcError(f"actions: expected shape ({self.num_envs}, {C.ACTION_DIM}), got {actions.shape}")
+        n = self.num_envs
+        obs = np.zeros((n, C.OBS_DIM), dtype=np.float32)
+        rew, term, trunc = np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        final_obs = np.zeros((n, C.OBS_DIM), dtype=np.float32)
+        final_state = np.zeros((n, C.STATE_DIM))
+        infos = []
+        for i, env in enumerate(self.envs):
+            o, r, te, tr, info = env.step(actions[i])
+            if te or tr:
+                final_obs[i], final_state[i] = o, info["state"]
+                o, info = env.reset()
+            obs[i], rew[i], term[i], trunc[i] = o, r, te, tr
+            infos.append(info)
+        out = self._stack(infos)
+        out["final_obs"], out["final_state"], out["_final"] = final_obs, final_state, term | trunc
+        return obs, rew, term, trunc, out
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()

@@ -1,0 +1,303 @@
+"""Go2 env tests, parametrized over the robot registry (MuJoCo Playground style)."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import dmpc.robots
+from dmpc.errors import DmpcError
+from dmpc.robots.go2 import constants as C
+from dmpc.robots.go2 import randomization as R
+from dmpc.robots.go2.env import Go2Config, Go2Env, PushConfig
+from dmpc.robots.go2.randomization import FRICTION_FLOOR, RandomizationConfig
+
+ROBOTS = dmpc.robots.names()
+
+
+def _steps(env: Go2Env, n: int, action: np.ndarray | None = None) -> list[tuple]:
+    out = []
+    a = np.zeros(12, dtype=np.float32) if action is None else action
+    for _ in range(n):
+        out.append(env.step(a))
+    return out
+
+
+# -- generic, per registered robot -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_create_reset_step_shapes(robot: str) -> None:
+    env = dmpc.robots.make(robot)
+    layout = dmpc.robots.layout(robot)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == env.observation_space.shape and obs.dtype == np.float32
+    assert info["state"].shape == (layout.state_dim,)
+    assert info["action"].shape == (layout.action_dim,)
+    rng = np.random.default_rng(0)
+    for _ in range(25):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample() * 0.1 + rng.normal(0, 0.01, 12))
+        assert obs.shape == env.observation_space.shape
+        assert np.all(np.isfinite(obs)) and np.all(np.isfinite(info["state"])) and np.isfinite(reward)
+        assert isinstance(terminated, bool) and isinstance(truncated, bool)
+    assert not terminated
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_check_env_passes(robot: str) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # advisory warnings (unbounded obs box, unnormalized actions)
+        check_env(dmpc.robots.make(robot))
+        check_env(dmpc.robots.make(robot, randomization={"enabled": True}))
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_layout_matches_info_state(robot: str) -> None:
+    env = dmpc.robots.make(robot)
+    layout = dmpc.robots.layout(robot)
+    obs, info = env.reset(seed=1)
+    obs, *_, info = env.step(np.full(12, 0.3, dtype=np.float32))
+    state = info["state"]
+    assert layout.state_dim == state.shape[0] and layout.action_dim == info["action"].shape[0]
+    assert layout.dim == state.shape[0] + info["action"].shape[0]
+    # zero latency: the observed blocks equal the state's
+    np.testing.assert_allclose(obs[0:3], state[layout.slice("base_ang_vel")], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(obs[3:6], state[layout.slice("gravity")], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(obs[6:9], state[layout.slice("command")], atol=1e-6)
+    np.testing.assert_allclose(obs[9:21], state[layout.slice("q")], atol=1e-5)
+    np.testing.assert_allclose(obs[21:33], state[layout.slice("qdot")], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(obs[33:45], state[layout.slice("prev_action")], atol=1e-6)
+    np.testing.assert_allclose(state[layout.slice("prev_action")], info["action"])
+    np.testing.assert_allclose(state[layout.slice("base_lin_vel")], info["base_lin_vel"])
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_vec_env_shapes_and_autoreset(robot: str) -> None:
+    vec = dmpc.robots.make_vec(robot, 3, episode_length_s=0.1)
+    obs, infos = vec.reset(seed=0)
+    assert obs.shape == (3, C.OBS_DIM) and infos["state"].shape == (3, C.STATE_DIM)
+    for _ in range(5):
+        obs, rew, term, trunc, infos = vec.step(np.zeros((3, 12)))
+    assert trunc.all() and not term.any() and infos["_final"].all()
+    assert rew.shape == (3,) and infos["foot_pos"].shape == (3, 4, 3)
+    assert np.all(infos["time"] == 0.0)  # already reset for the next episode
+    with pytest.raises(DmpcError, match="actions"):
+        vec.step(np.zeros((2, 12)))
+
+
+# -- Go2 specifics ---------------------------------------------------------------------------------
+
+
+def test_model_matches_published_figures() -> None:
+    env = Go2Env()
+    m = env.model
+    assert m.nq == 19 and m.nv == 18 and m.nu == 12
+    assert abs(float(m.body_mass.sum()) - C.TOTAL_MASS) < 1e-6
+    names = [m.joint(i).name for i in range(1, m.njnt)]
+    assert tuple(names) == C.JOINT_NAMES
+    np.testing.assert_allclose(m.jnt_range[1:], C.JOINT_RANGES)
+    obs, info = env.reset(seed=0)
+    for _ in range(50):
+        obs, _, terminated, _, info = env.step(np.zeros(12))
+    assert not terminated
+    assert 0.27 <= info["base_height"] <= 0.30  # nominal stand under Kp = 40
+    assert info["foot_contact"].all()
+    assert np.all(np.abs(info["joint_torque"]) <= C.TORQUE_LIMITS + 1e-9)
+
+
+def test_info_privileged_values() -> None:
+    env = Go2Env()
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.full(12, 0.5))
+    assert info["foot_pos"].shape == (4, 3) and info["foot_contact"].dtype == bool
+    assert info["mech_power"] >= 0.0 and info["joint_torque"].shape == (12,)
+    np.testing.assert_allclose(info["command"], Go2Config().command.value)
+    np.testing.assert_allclose(info["time"], 0.02)
+
+
+def test_fall_terminates_upside_down() -> None:
+    env = Go2Env()
+    env.reset(seed=0)
+    env.data.qpos[2] = 0.35
+    env.data.qpos[3:7] = (0.0, 1.0, 0.0, 0.0)  # rolled by pi
+    _, reward, terminated, truncated, _ = env.step(np.zeros(12))
+    assert terminated and not truncated and reward == 0.0
+    with pytest.raises(DmpcError, match="reset"):
+        env.step(np.zeros(12))
+
+
+def test_huge_push_knocks_it_over() -> None:
+    env = Go2Env(push={"times_s": [0.1], "speed": 6.0, "direction": [0.0, 1.0]})
+    env.reset(seed=0)
+    terminated = False
+    for _ in range(150):
+        *_, terminated, _, _ = env.step(np.zeros(12))
+        if terminated:
+            break
+    assert terminated
+
+
+def test_push_changes_lateral_velocity_at_given_time() -> None:
+    kw = {"command": {"value": (0.0, 0.0, 0.0)}}
+    base, pushed = Go2Env(**kw), Go2Env(**kw, push={"times_s": [0.5], "speed": 1.0, "direction": [0, 1]})
+    base.reset(seed=0)
+    pushed.reset(seed=0)
+    dvy, dvx = {}, {}
+    for _ in range(30):
+        i0 = base.step(np.zeros(12))[-1]
+        i1 = pushed.step(np.zeros(12))[-1]
+        t = round(i1["time"], 3)
+        dvy[t] = i1["base_lin_vel"][1] - i0["base_lin_vel"][1]
+        dvx[t] = i1["base_lin_vel"][0] - i0["base_lin_vel"][0]
+    assert all(abs(dvy[t]) < 1e-9 for t in dvy if t <= 0.5)  # identical up to the push time
+    # the step starting at t = 0.5 s carries the +1 m/s leftward push (minus contact losses)
+    assert dvy[0.52] > 0.6 and abs(dvx[0.52]) < 0.2
+    assert dvy[0.6] > 0.2  # and it persists for a while
+
+
+def test_push_config_validation() -> None:
+    with pytest.raises(DmpcError, match="push.direction"):
+        PushConfig(direction=(0.0, 0.0))
+    with pytest.raises(DmpcError, match="push.speed"):
+        Go2Env(push={"speed": -1.0})
+
+
+def test_scheduled_command_switches_at_the_right_time() -> None:
+    sched = [(0.5, 0.3, 0.0, 0.0), (0.5, 0.0, 0.2, 0.0), (1.0, -0.3, 0.0, 0.5)]
+    env = Go2Env(command={"mode": "schedule", "schedule": sched})
+    obs, info = env.reset(seed=0)
+    np.testing.assert_allclose(obs[6:9], [0.3, 0.0, 0.0])
+    seen = {}
+    for _ in range(60):
+        obs, *_, info = env.step(np.zeros(12))
+        seen[round(info["time"], 2)] = obs[6:9].copy()
+    np.testing.assert_allclose(seen[0.48], [0.3, 0.0, 0.0])
+    np.testing.assert_allclose(seen[0.5], [0.0, 0.2, 0.0], atol=1e-7)
+    np.testing.assert_allclose(seen[0.98], [0.0, 0.2, 0.0], atol=1e-7)
+    np.testing.assert_allclose(seen[1.0], [-0.3, 0.0, 0.5], atol=1e-7)
+    np.testing.assert_allclose(seen[1.2], [-0.3, 0.0, 0.5], atol=1e-7)  # last segment is held
+
+
+def test_random_and_fixed_commands() -> None:
+    env = Go2Env(command={"mode": "random", "vx": (0.2, 0.4), "vy": (0.0, 0.0), "yaw": (-0.1, 0.1)})
+    cmds = np.array([env.reset(seed=s)[0][6:9] for s in range(20)])
+    assert np.all((cmds[:, 0] >= 0.2) & (cmds[:, 0] <= 0.4)) and np.all(cmds[:, 1] == 0.0)
+    assert np.ptp(cmds[:, 0]) > 0.05
+    obs, _ = env.reset(seed=0, options={"command": (0.1, 0.2, 0.3)})
+    np.testing.assert_allclose(obs[6:9], [0.1, 0.2, 0.3], atol=1e-7)
+    env.set_command(-0.5)
+    obs, *_ = env.step(np.zeros(12))
+    np.testing.assert_allclose(obs[6:9], [-0.5, 0.0, 0.0])
+    with pytest.raises(DmpcError, match="command.mode"):
+        Go2Env(command={"mode": "sometimes"})
+    with pytest.raises(DmpcError, match="reset options"):
+        env.reset(options={"comand": (0, 0, 0)})
+
+
+def test_latency_buffer_delays_observation() -> None:
+    # 20 ms latency = 4 substeps of 5 ms = exactly one control step
+    env = Go2Env(latency_s=0.02)
+    obs, info = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    prev = info
+    for _ in range(10):
+        obs, *_, info = env.step(rng.normal(0.0, 0.5, 12))
+        np.testing.assert_allclose(obs[9:21], prev["state"][12:24], atol=1e-6)  # q one step late
+        np.testing.assert_allclose(obs[21:33], prev["state"][24:36], rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(obs[6:9], info["state"][9:12])  # command is not delayed
+        np.testing.assert_allclose(obs[33:45], info["state"][36:48], atol=1e-6)  # nor the previous action
+        assert np.abs(obs[9:21] - info["state"][12:24]).max() > 1e-5  # and it really differs from now
+        prev = info
+
+
+def test_randomization_samples_lie_in_ranges() -> None:
+    cfg = RandomizationConfig(enabled=True)
+    rng = np.random.default_rng(0)
+    draws = [R.sample(cfg, rng) for _ in range(300)]
+    mass = np.array([d.added_mass for d in draws])
+    com = np.array([d.com_offset for d in draws])
+    fric = np.array([d.friction for d in draws])
+    init = np.array([d.init_joint_scale for d in draws])
+    strength = np.array([d.motor_strength for d in draws])
+    lat = np.array([d.latency_s for d in draws])
+    assert mass.min() >= 1.0 and mass.max() <= 3.0
+    assert np.all(np.abs(com) <= np.array([0.2, 0.1, 0.05]))
+    assert fric.min() >= FRICTION_FLOOR and fric.max() <= 2.0
+    assert init.min() >= 0.5 and init.max() <= 1.5 and init.shape == (300, 12)
+    assert strength.min() >= 0.9 and strength.max() <= 1.1
+    assert lat.min() >= 0.005 and lat.max() <= 0.045
+    for arr in (mass, com[:, 0], fric, lat):  # really random, not constant
+        assert np.ptp(arr) > 0.3 * (arr.max() - arr.min() + 1e-12)
+    off = R.sample(RandomizationConfig(enabled=False), rng)
+    assert off.added_mass == 0.0 and off.friction == 1.0 and off.latency_s == 0.0
+
+
+def test_randomization_is_applied_to_the_model() -> None:
+    env = Go2Env(randomization={"enabled": True})
+    trunk = env._trunk
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        p = env.params
+        m = env.model
+        assert abs(m.body_mass[trunk] - (6.921 + p.added_mass)) < 1e-9
+        np.testing.assert_allclose(m.body_ipos[trunk], env._nominal_model.body_ipos + p.com_offset)
+        assert np.all(m.geom_friction[:, 0] == p.friction)
+        expected_q = np.clip(C.NOMINAL_Q * p.init_joint_scale, C.JOINT_LOWER, C.JOINT_UPPER)
+        np.testing.assert_allclose(info["state"][12:24], expected_q, atol=1e-9)
+        assert env._delay == round(p.latency_s / env.config.sim_dt)
+        assert info["domain"]["friction"] == p.friction
+
+
+def test_inverted_or_empty_ranges_are_refused() -> None:
+    for key in ("added_mass", "com_x", "com_y", "com_z", "friction", "init_joint_scale", "motor_strength", "latency"):
+        with pytest.raises(DmpcError, match=f"randomization.{key}"):
+            RandomizationConfig(**{key: (0.9, 0.1)})
+        with pytest.raises(DmpcError, match=f"randomization.{key}"):
+            Go2Env(randomization={key: []})
+    with pytest.raises(DmpcError, match="randomization.latency"):
+        Go2Env(randomization={"latency": (0.02, 0.01)})
+    with pytest.raises(DmpcError, match="command.vx"):
+        Go2Env(command={"vx": (1.0, -1.0)})
+    with pytest.raises(DmpcError, match="randomization.frictoin: unknown key"):
+        Go2Env(randomization={"frictoin": (0.0, 1.0)})
+    with pytest.raises(DmpcError, match="kpp: unknown key"):
+        Go2Config(kpp=3)
+    with pytest.raises(DmpcError, match="sim_dt"):
+        Go2Config(sim_dt=0.003)
+
+
+def test_friction_guard() -> None:
+    cfg = RandomizationConfig(enabled=True, friction=(0.0, 0.0 + FRICTION_FLOOR))
+    rng = np.random.default_rng(0)
+    assert all(R.sample(cfg, rng).friction == FRICTION_FLOOR for _ in range(20))
+    cfg = RandomizationConfig(enabled=True, friction=(0.0, 0.2))
+    assert min(R.sample(cfg, rng).friction for _ in range(200)) >= FRICTION_FLOOR
+    with pytest.raises(DmpcError, match="randomization.friction.*floor"):
+        RandomizationConfig(friction=(0.0, 0.01))
+    with pytest.raises(DmpcError, match="friction"):
+        Go2Config(friction=0.0)
+
+
+@pytest.mark.parametrize("terrain", ["slope", "rough"])
+def test_terrains_build_and_measure_height_above_ground(terrain: str) -> None:
+    env = Go2Env(terrain=terrain)
+    _, info = env.reset(seed=0)
+    assert env.model.ngeom > Go2Env().model.ngeom
+    assert 0.25 < info["base_height"] < 0.35
+    env.data.qpos[0] = 3.5 if terrain == "slope" else 5.0  # over the ramp / the bumps
+    above = env._ground_height(np.array([env.data.qpos[0], 0.0, 2.0]))
+    assert above > (0.2 if terrain == "slope" else 0.0)
+
+
+def test_gymnasium_registration() -> None:
+    import dmpc.robots.go2  # noqa: F401
+
+    env = gymnasium.make("dmpc/Go2-v0", terrain="slope")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (45,)
+    assert env.unwrapped.config.terrain == "slope"
+    env.close()
