@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from dmpc.checkpoint import LoadedCheckpoint, check_layout, load_checkpoint, resolve_device
+from dmpc.checkpoint import LoadedCheckpoint, check_layout, checkpoint_paths, load_checkpoint, resolve_device
 from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout
@@ -36,7 +36,8 @@ def checkpoint_path(task: Task) -> Path:
     p = Path(ref).expanduser()
     candidates = [p] if p.is_absolute() else [task.base_dir / p, Path.cwd() / p]
     for c in candidates:
-        if c.with_suffix(".json").is_file() or (c.is_dir() and any(c.glob("*.json"))) or c.is_file():
+        files = checkpoint_paths(c)
+        if files.meta.is_file() or files.weights.is_file():
             return c
     raise DmpcError(f"checkpoint: file not found: {ref} (looked in {', '.join(str(c.parent) for c in candidates)})")
 
@@ -89,6 +90,8 @@ def build_planner(task: Task, loaded: LoadedCheckpoint) -> Planner:
         raise DmpcError(f"planner.horizon: the checkpoint was trained with H = {loaded.horizon}, the task says "
                         f"{p.horizon}")
     device = loaded.wrapper.device
+    if device.type == "cpu" and p.cpu_threads is not None:
+        torch.set_num_threads(p.cpu_threads)
     objective = task.build_objective(loaded.layout, loaded.horizon + 1, loaded.dt, device=str(device))
     sampler = DiffusionSampler(
         loaded.wrapper, make_scheduler(task, loaded), objective.reward, objective.constraints, loaded.layout,

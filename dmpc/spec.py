@@ -32,6 +32,8 @@ class PlannerSpec(_Strict):
     cache_refresh: bool = Field(True, description="plan from noise again on a command change")
     refresh_every: int = Field(0, ge=0, description="also plan from noise every this many plans (0: never)")
     device: str = Field("auto", description="'auto', 'cpu', 'cuda' or 'cuda:N'")
+    cpu_threads: int | None = Field(1, ge=1, description="torch intra-op threads when planning on the CPU "
+                                                         "(None: torch's default); small batches run best on 1")
 
     @model_validator(mode="after")
     def _check(self) -> PlannerSpec:

@@ -7,3 +7,7 @@ defaults:
 
 name: walk
 description: walk at the commanded velocity (0.5 m/s forward)
+env:
+  command:
+    mode: fixed
+    value: [0.5, 0.0, 0.0]

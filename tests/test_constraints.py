@@ -10,6 +10,7 @@ import pytest
 import torch
 
 import dmpc.constraints as C
+from dmpc import registry
 from dmpc.constraints.base import ConstraintSet
 from dmpc.errors import DmpcError
 from dmpc.layout import Field, Layout
@@ -17,7 +18,8 @@ from dmpc.registry import BuildContext, all_terms, get
 
 B, H = 32, 12
 NAMES = tuple(f"j{i}" for i in range(12))
-LAYOUT = Layout((Field("q", 12, "state", NAMES), Field("v", 3, "state")))  # D = 15; v has no element names
+LAYOUT = Layout((Field("q", 12, "action", NAMES), Field("v", 3, "action")))  # D = 15; v has no element names
+# (action fields: every step is constrained; on state fields step 0, the measured state, is left out)
 CTX = BuildContext(layout=LAYOUT, horizon=H, dt=0.02)
 RNG = np.random.default_rng(7)
 POLY_A = RNG.normal(size=(20, 12))
@@ -357,3 +359,17 @@ def test_intersection_method_follows_members_and_flattens() -> None:
     assert C.Intersection([b]).method == "fast"
     nested = C.Intersection([C.Intersection([a, b]), b])
     assert len(nested.sets) == 3
+
+
+def test_state_field_leaves_the_measured_step_alone() -> None:
+    """On a state field the default steps start at 1: step 0 is s0, which the sampler re-imposes."""
+    layout = Layout((Field("q", 2, "state", ("a", "b")), Field("u", 2, "action")))
+    ctx = BuildContext(layout=layout, horizon=5, dt=0.1)
+    s = registry.get("constraint", "box").bind(ctx, {"field": "q", "low": -1.0, "high": 1.0}, where="c")
+    tau = torch.full((3, 5, 4), 5.0)
+    out = s.project(tau)
+    assert torch.all(out[:, 0, :2] == 5.0) and torch.all(out[:, 1:, :2] == 1.0)
+    assert float(s.violation(out).max()) == 0.0
+    all_steps = registry.get("constraint", "box").bind(
+        ctx, {"field": "q", "low": -1.0, "high": 1.0, "steps": [0, 1, 2, 3, 4]}, where="c")
+    assert torch.all(all_steps.project(tau)[:, :, :2] == 1.0)

@@ -20,8 +20,9 @@ def _args(p: argparse.ArgumentParser) -> None:
         if f.annotation is bool:
             p.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=f.description)
         else:
+            default = f.get_default(call_default_factory=True)
             p.add_argument(flag, dest=name, default=None, metavar=name.upper(),
-                           help=f"{f.description} (default {f.default!r})" if not f.is_required() else f.description)
+                           help=f"{f.description} (default {json.dumps(default)})")
 
 
 def _value(text: str) -> Any:
@@ -46,13 +47,12 @@ def _train(args: argparse.Namespace) -> int:
         if not isinstance(loaded, dict):
             raise DmpcError(f"--config {args.config}: expected a mapping of TrainConfig fields")
         values.update(loaded)
-    for name in TrainConfig.model_fields:
+    for name, f in TrainConfig.model_fields.items():
         v = getattr(args, name, None)
         if v is None:
             continue
-        values[name] = v if isinstance(v, bool) else _value(v)
-    if isinstance(values.get("dataset"), (int, float)):
-        values["dataset"] = str(values["dataset"])
+        text_field = f.annotation in (str, str | None)
+        values[name] = v if isinstance(v, bool) or text_field else _value(v)
     cfg = parse_train_config(values, source="dmpc train")
     path = train(cfg)
     print(f"checkpoint: {path}")

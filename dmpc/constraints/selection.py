@@ -71,7 +71,9 @@ def select(ctx: BuildContext, kind: str, field: str, elements: Sequence[str | in
     """Resolve ``field``/``elements``/``steps`` for a constraint of ``kind``; DmpcError on bad names.
 
     ``steps`` may hold negative entries counted from the end (-1 is the last step); None means
-    ``first_step .. H-1``.
+    ``first_step .. H-1``, except that on a *state* field it starts at ``first_step + 1``: step 0
+    holds the measured current state, which the sampler re-imposes after every projection, so a
+    limit there could neither be met nor changed by planning (give ``steps`` to include it anyway).
     """
     label = f"{kind} '{field}'"
     layout = ctx.layout
@@ -90,7 +92,8 @@ def select(ctx: BuildContext, kind: str, field: str, elements: Sequence[str | in
     offset = layout.slice(field).start
     names = tuple(fdef.elements[c - offset] if fdef.elements is not None else str(c - offset) for c in cols)
     if steps is None:
-        resolved = list(range(first_step, horizon))
+        start = first_step + 1 if fdef.kind == "state" and horizon > first_step + 1 else first_step
+        resolved = list(range(start, horizon))
     else:
         if len(steps) == 0:
             raise DmpcError(f"{label}: steps is empty; leave it out to apply the constraint at every step")

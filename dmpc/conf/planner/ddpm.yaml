@@ -11,3 +11,4 @@ cache_skip: 7
 cache_refresh: true
 refresh_every: 0
 device: auto
+cpu_threads: 1

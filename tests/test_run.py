@@ -1,0 +1,105 @@
+"""`dmpc run` end to end on a tiny Go2 prior trained here: one run, a two-point sweep, bad inputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from dmpc.data.collect import collect
+from dmpc.layout import Field, Layout
+from dmpc.train import parse_train_config, train, train_on_windows
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def tiny_go2_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Collect 2 demonstrator episodes of 2 s and train a tiny transformer prior for 30 steps."""
+    root = tmp_path_factory.mktemp("tiny")
+    data = root / "go2.h5"
+    collect(data, episodes=2, seconds=2.0, workers=1, seed=0, progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cfg = parse_train_config({"dataset": str(data), "out": str(root / "ckpt"), "steps": 30, "batch_size": 32,
+                                  "model": "transformer", "model_kwargs": {"width": 32, "depth": 1, "heads": 2},
+                                  "warmup_steps": 5, "save_every": 30, "val_every": 30, "log_every": 10})
+        path = train(cfg, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    return path
+
+
+def dmpc(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return subprocess.run([sys.executable, "-m", "dmpc", *args], capture_output=True, text=True, timeout=600,
+                          cwd=cwd, env=env)
+
+
+def test_run_writes_summary_and_steps(tiny_go2_checkpoint: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    res = dmpc("run", str(REPO / "tasks/joint_position_neg.yaml"), f"checkpoint={tiny_go2_checkpoint}",
+               "run.seconds=0.6", "run.episodes=2", "run.num_envs=2", "--out", str(out), "--no-live", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 2 and 0.0 <= summary["stability"] <= 1.0
+    assert summary["plans"] >= 2 and summary["plan_latency_ms_p50"] > 0
+    # the rear-calf box is projected exactly on every planned trajectory
+    assert summary["violation_planned_max"] <= 1e-4
+    assert set(summary["reward_terms_planned"]) == {"tracking", "rear_calf"}
+    lines = (out / "steps.csv").read_text().strip().splitlines()
+    assert lines[0].startswith("episode,step,time") and len(lines) == 1 + 2 * 30
+    assert "stability" in res.stdout and "plan latency" in res.stdout
+
+
+def test_two_point_sweep_compares_and_resumes(tiny_go2_checkpoint: Path, tmp_path: Path) -> None:
+    sweep = tmp_path / "sweep"
+    args = ["run", str(REPO / "tasks/walk.yaml"), f"checkpoint={tiny_go2_checkpoint}", "run.seconds=0.3", "-m",
+            "planner.n_candidates=1,4", "--out", str(sweep)]
+    res = dmpc(*args, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    for job in ("0", "1"):
+        assert (sweep / job / "summary.json").is_file()
+    rows = (sweep / "comparison.csv").read_text().strip().splitlines()
+    assert len(rows) == 3 and "planner.n_candidates=1" in rows[1] and "planner.n_candidates=4" in rows[2]
+    assert (sweep / "comparison.png").stat().st_size > 0
+    before = (sweep / "0" / "summary.json").stat().st_mtime_ns
+    again = dmpc(*args, cwd=tmp_path)  # an interrupted (here: finished) sweep resumes: done jobs are kept
+    assert again.returncode == 0, again.stderr
+    assert "2 of 2 runs already done" in again.stdout
+    assert (sweep / "0" / "summary.json").stat().st_mtime_ns == before
+
+
+@pytest.mark.parametrize(("overrides", "needle"), [
+    (["checkpoint=/nowhere/ckpt"], "checkpoint: file not found: /nowhere/ckpt"),
+    (["planner.horizon=7"], "planner.horizon"),
+    (["-m", "planner.n_candidates=2,many"], "planner.n_candidates"),
+    (["+env.bogus=1"], "env: bogus"),
+])
+def test_bad_input_is_one_line_exit_2(tiny_go2_checkpoint: Path, tmp_path: Path, overrides: list[str],
+                                      needle: str) -> None:
+    args = [f"checkpoint={tiny_go2_checkpoint}", *overrides] if "checkpoint=" not in overrides[0] else overrides
+    res = dmpc("run", str(REPO / "tasks/walk.yaml"), "run.seconds=0.2", *args, "--out", str(tmp_path / "o"),
+               cwd=tmp_path)
+    assert res.returncode == 2, (res.stdout, res.stderr)
+    assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert needle in res.stderr
+    assert not (tmp_path / "o" / "0").exists()  # a bad sweep value starts no job
+
+
+def test_checkpoint_with_another_layout_is_refused(tmp_path: Path) -> None:
+    layout = Layout((Field("pos", 2, "state"), Field("force", 2, "action")))
+    windows = torch.randn(64, 12, layout.dim)
+    cfg = parse_train_config({"out": str(tmp_path / "other"), "steps": 2, "batch_size": 8, "model": "mlp",
+                              "warmup_steps": 0, "save_every": 2, "val_every": 2})
+    train_on_windows(windows, layout, cfg)
+    res = dmpc("run", str(REPO / "tasks/walk.yaml"), f"checkpoint={tmp_path / 'other'}", "run.seconds=0.2",
+               cwd=tmp_path)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "layout" in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
