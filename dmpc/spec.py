@@ -28,7 +28,7 @@ class PlannerSpec(_Strict):
     guidance_scale: float = Field(1.0, ge=0.0, description="lambda in tau += lambda * Sigma_k * grad R")
     projection: bool = True
     replan_margin: int = Field(3, ge=0, description="D: actions executed from the old plan while replanning")
-    cache_skip: int = Field(7, ge=0, description="m: denoising steps skipped by the warm start")
+    cache_skip: int = Field(3, ge=0, description="m: denoising steps skipped by the warm start")
     cache_refresh: bool = Field(True, description="plan from noise again on a command change")
     refresh_every: int = Field(0, ge=0, description="also plan from noise every this many plans (0: never)")
     device: str = Field("auto", description="'auto', 'cpu', 'cuda' or 'cuda:N'")

@@ -103,3 +103,12 @@ def test_checkpoint_with_another_layout_is_refused(tmp_path: Path) -> None:
                cwd=tmp_path)
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert "layout" in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+def test_shipped_checkpoint_runs_the_walk_task(tmp_path: Path) -> None:
+    """The README's main command, shortened: `dmpc run tasks/walk.yaml` with the packaged checkpoint."""
+    out = tmp_path / "walk"
+    res = dmpc("run", str(REPO / "tasks/walk.yaml"), "run.seconds=0.5", "--out", str(out), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 1 and summary["falls"] == 0

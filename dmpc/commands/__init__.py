@@ -1,3 +1,3 @@
 """Subcommands of `dmpc` beyond `plugins` and `validate`; importing this package registers them."""
 
-from dmpc.commands import collect, run, train  # noqa: F401
+from dmpc.commands import collect, finetune, reward_model, run, train  # noqa: F401

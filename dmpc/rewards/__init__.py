@@ -14,6 +14,7 @@ from dmpc.rewards.composite import (
 )
 from dmpc.rewards.energy import MechPowerL1
 from dmpc.rewards.field_target import FieldTargetExp, FieldTargetL1, FieldTargetL2
+from dmpc.rewards.neural import NeuralReward  # noqa: F401  (registers the neural_reward term)
 from dmpc.rewards.posture import JointPostureL2, JointRangeL2
 from dmpc.rewards.regularization import JointAccL2, JointVelL2
 from dmpc.rewards.tracking import VelocityTrackingExp

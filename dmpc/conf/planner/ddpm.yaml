@@ -1,4 +1,7 @@
-# Paper defaults: H=11, D=3, K=10 DDPM steps, m=7 cached steps with a refresh (config E).
+# Paper defaults H=11, D=3, K=10 DDPM steps, refresh on command change -- but m=3 cached steps, not
+# the paper's 7: with the shipped prior a warm start noised only to step 3 of 10 cannot regrow the
+# 8 padded rows of the shifted plan and the robot stops walking (E_v 97% at m=7, 93% at m=5,
+# 29% at m=3, 31% at m=0; 10 s walk at 0.5 m/s). planner=config_E keeps the paper's m=7.
 horizon: 11
 n_candidates: 16
 scheduler: ddpm
@@ -7,7 +10,7 @@ guidance: true
 guidance_scale: 1.0
 projection: true
 replan_margin: 3
-cache_skip: 7
+cache_skip: 3
 cache_refresh: true
 refresh_every: 0
 device: auto

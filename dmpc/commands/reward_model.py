@@ -1,0 +1,74 @@
+"""`dmpc train-reward`: fit a neural reward model f(tau_k, k) on a dataset; every RewardModelConfig field is a flag."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from dmpc.cli import command
+from dmpc.errors import DmpcError
+
+
+def config_flags(p: argparse.ArgumentParser, model: Any, skip: tuple[str, ...] = ()) -> None:
+    """One flag per field of the pydantic ``model`` but ``skip`` (``--batch-size`` for ``batch_size``; bools
+    as ``--x/--no-x``; other values parsed as JSON when they parse, else taken as strings)."""
+    p.add_argument("--config", type=Path, help=f"YAML file of {model.__name__} fields (flags override it)")
+    for name, f in model.model_fields.items():
+        if name in skip:
+            continue
+        flag = "--" + name.replace("_", "-")
+        text = (f.description or "").replace("%", "%%")  # argparse formats help with %
+        if f.annotation is bool:
+            p.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=text)
+        else:
+            default = "required" if f.is_required() else json.dumps(f.get_default(call_default_factory=True))
+            p.add_argument(flag, dest=name, default=None, metavar=name.upper(), help=f"{text} (default {default})")
+
+
+def config_values(args: argparse.Namespace, model: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The values given on the command line (and in ``--config``), ready for ``model(**values)``."""
+    import yaml
+
+    values: dict[str, Any] = {}
+    if args.config is not None:
+        if not args.config.is_file():
+            raise DmpcError(f"--config: file not found: {args.config}")
+        loaded = yaml.safe_load(args.config.read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise DmpcError(f"--config {args.config}: expected a mapping of {model.__name__} fields")
+        values.update(loaded)
+    for name, f in model.model_fields.items():
+        v = None if name in skip else getattr(args, name, None)
+        if v is None:
+            continue
+        text_field = f.annotation in (str, str | None)
+        values[name] = v if isinstance(v, bool) or text_field else _value(v)
+    return values
+
+
+def _value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _args(p: argparse.ArgumentParser) -> None:
+    from dmpc.reward_models import RewardModelConfig
+
+    config_flags(p, RewardModelConfig)
+
+
+@command("train-reward", "train a neural reward model f(tau_k, k) on dataset labels (base height, energy, "
+                         "foot clearance)", _args)
+def _train_reward(args: argparse.Namespace) -> int:
+    from dmpc.reward_models import RewardModelConfig, format_metrics, load_reward_model, train_reward_model
+
+    cfg = RewardModelConfig(**config_values(args, RewardModelConfig))
+    path = train_reward_model(cfg)
+    if not cfg.progress:
+        print(format_metrics(cfg.label, load_reward_model(path).metrics))
+    print(f"reward model: {path}")
+    return 0
