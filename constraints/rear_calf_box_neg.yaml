@@ -1,7 +1,7 @@
-# Tightened rear-calf range below nominal: the planned rear calves must stay in [-2.4, -1.8] rad.
+# Tightened rear-calf range on the bent side: the planned rear calves must stay in [-2.6, -2.35] rad.
 type: box
 params:
   field: q
   elements: [RR_calf, RL_calf]
-  low: -2.4
-  high: -1.8
+  low: -2.6
+  high: -2.35

@@ -1,4 +1,4 @@
-# Joint position N: rear calves toward -2.0 rad (reward) and inside [-2.4, -1.8] (projection).
+# Joint position N: rear calves toward -2.5 rad (reward) and inside [-2.6, -2.35] (projection).
 defaults:
   - walk
   - /rewards@rewards.rear_calf: rear_calf_posture_neg

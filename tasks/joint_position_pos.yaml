@@ -1,4 +1,4 @@
-# Joint position P: rear calves toward -1.1 rad (reward) and inside [-1.3, -0.9] (projection).
+# Joint position P: rear calves toward -1.8 rad (reward) and inside [-1.95, -1.7] (projection).
 defaults:
   - walk
   - /rewards@rewards.rear_calf: rear_calf_posture_pos

@@ -54,7 +54,9 @@ def test_run_writes_summary_and_steps(tiny_go2_checkpoint: Path, tmp_path: Path)
     assert summary["violation_planned_max"] <= 1e-4
     assert set(summary["reward_terms_planned"]) == {"tracking", "rear_calf"}
     lines = (out / "steps.csv").read_text().strip().splitlines()
-    assert lines[0].startswith("episode,step,time") and len(lines) == 1 + 2 * 30
+    # one row per env step: 30 per episode, fewer for an episode that ended in a fall
+    assert lines[0].startswith("episode,step,time")
+    assert 1 + 2 * 30 - 30 * summary["falls"] <= len(lines) <= 1 + 2 * 30
     assert "stability" in res.stdout and "plan latency" in res.stdout
 
 
