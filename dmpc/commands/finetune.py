@@ -13,7 +13,7 @@ from dmpc.cli import command
 
 
 def _args(p: argparse.ArgumentParser) -> None:
-    from dmpc.commands.reward_model import config_flags
+    from dmpc.commands.flags import config_flags
     from dmpc.finetune import FinetuneConfig
 
     config_flags(p, FinetuneConfig, skip=("overrides",))
@@ -22,7 +22,7 @@ def _args(p: argparse.ArgumentParser) -> None:
 
 @command("finetune", "finetune the prior by reward-weighted denoising on planner rollouts (resumable)", _args)
 def _finetune(args: argparse.Namespace) -> int:
-    from dmpc.commands.reward_model import config_values
+    from dmpc.commands.flags import config_values
     from dmpc.finetune import FinetuneConfig, finetune
 
     values = config_values(args, FinetuneConfig, skip=("overrides",))
