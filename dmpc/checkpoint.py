@@ -278,24 +278,32 @@ class LoadedCheckpoint:
         return scheduler_from_config(self.scheduler_config)
 
 
-def read_metadata(path: str | Path) -> dict[str, Any]:
-    """The checkpoint's JSON, checked to be ours and of a readable version (weights not read)."""
+def read_format_json(path: str | Path, fmt: str, max_version: int, what: str) -> dict[str, Any]:
+    """The JSON beside a safetensors file, checked to carry ``"format": fmt`` and a version this dmpc
+    reads (1..``max_version``); ``what`` names the kind of file in errors ("checkpoint", ...)."""
     paths = checkpoint_paths(path)
     if not paths.meta.is_file():
-        raise DmpcError(f"checkpoint file not found: {paths.meta}")
+        raise DmpcError(f"{what} file not found: {paths.meta}")
     try:
         doc = json.loads(paths.meta.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError):
-        raise DmpcError(f"{paths.meta}: not a dmpc checkpoint (not valid JSON)") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise DmpcError(f"{paths.meta}: not a dmpc checkpoint (no \"format\": \"{FORMAT}\")")
+        raise DmpcError(f"{paths.meta}: not a dmpc {what} (not valid JSON)") from None
+    found = doc.get("format") if isinstance(doc, dict) else None
+    if found != fmt:
+        hint = " (it is a diffusion checkpoint)" if found == FORMAT else ""
+        raise DmpcError(f"{paths.meta}: not a dmpc {what} (format {found!r}, expected '{fmt}'){hint}")
     version = doc.get("format_version")
     if not isinstance(version, int) or version < 1:
         raise DmpcError(f"{paths.meta}: bad format_version {version!r}")
-    if version > FORMAT_VERSION:
+    if version > max_version:
         raise DmpcError(f"{paths.meta}: written by a newer dmpc (format version {version}; "
-                        f"this dmpc reads up to {FORMAT_VERSION})")
+                        f"this dmpc reads up to {max_version})")
     return doc
+
+
+def read_metadata(path: str | Path) -> dict[str, Any]:
+    """The checkpoint's JSON, checked to be ours and of a readable version (weights not read)."""
+    return read_format_json(path, FORMAT, FORMAT_VERSION, "checkpoint")
 
 
 def read_weights(paths: CheckpointPaths, expected_sha256: str | None) -> dict[str, torch.Tensor]:

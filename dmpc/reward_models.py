@@ -76,6 +76,7 @@ from dmpc.checkpoint import (
     checkpoint_paths,
     file_sha256,
     json_sha256,
+    read_format_json,
     read_metadata,
     resolve_device,
     safetensors_metadata,
@@ -351,22 +352,7 @@ class LoadedRewardModel:
 
 def read_reward_metadata(path: str | Path) -> dict[str, Any]:
     """The reward model's JSON, checked to be a dmpc reward model of a readable version."""
-    paths = checkpoint_paths(path)
-    if not paths.meta.is_file():
-        raise DmpcError(f"reward model file not found: {paths.meta}")
-    try:
-        doc = json.loads(paths.meta.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise DmpcError(f"{paths.meta}: not a dmpc reward model (not valid JSON)") from None
-    fmt = doc.get("format") if isinstance(doc, dict) else None
-    if fmt != FORMAT:
-        hint = " (it is a diffusion checkpoint)" if fmt == "dmpc-checkpoint" else ""
-        raise DmpcError(f"{paths.meta}: not a dmpc reward model (format {fmt!r}, expected '{FORMAT}'){hint}")
-    version = doc.get("format_version")
-    if not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
-        raise DmpcError(f"{paths.meta}: unreadable reward-model format_version {version!r} "
-                        f"(this dmpc reads 1..{FORMAT_VERSION})")
-    return doc
+    return read_format_json(path, FORMAT, FORMAT_VERSION, "reward model")
 
 
 def load_reward_model(path: str | Path, device: str | torch.device = "cpu") -> LoadedRewardModel:
