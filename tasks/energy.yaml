@@ -8,4 +8,4 @@ name: energy
 description: walk at 0.5 m/s with less mechanical energy
 rewards:
   energy:
-    weight: 0.025
+    weight: 0.02
