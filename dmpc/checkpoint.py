@@ -306,6 +306,23 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return read_format_json(path, FORMAT, FORMAT_VERSION, "checkpoint")
 
 
+def read_state_file(path: Path, fmt: str, version: int, what: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """A resumable run's state: safetensors tensors plus the JSON document in its header, checked to be
+    ``fmt`` at ``version``; ``what`` ("training state", ...) names it in the one-line errors."""
+    if not path.is_file():
+        raise DmpcError(f"resume: no saved run to resume: {path} not found")
+    try:
+        blob = path.read_bytes()
+        tensors = st_load(blob)
+        header = safetensors_metadata(blob)
+        doc = json.loads(header["json"])
+    except (SafetensorError, KeyError, ValueError, OSError) as exc:
+        raise DmpcError(f"resume: {path} is not a readable {what} ({exc})") from None
+    if header.get("format") != fmt or doc.get("format_version") != version:
+        raise DmpcError(f"resume: {path} is not a dmpc {what} of version {version}")
+    return tensors, doc
+
+
 def read_weights(paths: CheckpointPaths, expected_sha256: str | None) -> dict[str, torch.Tensor]:
     """The safetensors file's tensors (on CPU), checked against the recorded sha256."""
     if not paths.weights.is_file():

@@ -56,8 +56,6 @@ import numpy as np
 import pydantic
 import torch
 from pydantic import BaseModel, ConfigDict, Field
-from safetensors import SafetensorError
-from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from dmpc.checkpoint import (
@@ -70,8 +68,8 @@ from dmpc.checkpoint import (
     json_sha256,
     load_checkpoint,
     read_metadata,
+    read_state_file,
     resolve_device,
-    safetensors_metadata,
     save_checkpoint,
     state_tensors,
     strip_prefix,
@@ -724,17 +722,7 @@ class _Finetune:
         from dmpc.train import _load_optimizer
 
         path = self.out / STATE_FILE
-        if not path.is_file():
-            raise DmpcError(f"resume: no saved run to resume: {path} not found")
-        try:
-            blob = path.read_bytes()
-            tensors = st_load(blob)
-            header = safetensors_metadata(blob)
-            doc = json.loads(header["json"])
-        except (SafetensorError, KeyError, ValueError, OSError) as exc:
-            raise DmpcError(f"resume: {path} is not a readable finetuning state ({exc})") from None
-        if header.get("format") != STATE_FORMAT or doc.get("format_version") != STATE_VERSION:
-            raise DmpcError(f"resume: {path} is not a dmpc finetuning state of version {STATE_VERSION}")
+        tensors, doc = read_state_file(path, STATE_FORMAT, STATE_VERSION, "finetuning state")
         if doc.get("config_sha256") != self.cfg.sha256():
             saved, mine = doc.get("config", {}), self.cfg.model_dump(mode="json")
             diff = [k for k in mine if k not in RESUME_FREE_FIELDS and saved.get(k) != mine[k]]

@@ -39,8 +39,6 @@ from typing import Any, Literal
 
 import torch
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, field_validator
-from safetensors import SafetensorError
-from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from torch import nn
 
@@ -50,8 +48,8 @@ from dmpc.checkpoint import (
     atomic_write_bytes,
     file_sha256,
     json_sha256,
+    read_state_file,
     resolve_device,
-    safetensors_metadata,
     save_checkpoint,
     state_tensors,
     strip_prefix,
@@ -401,17 +399,7 @@ class _Run:
 
     def restore(self) -> None:
         path = self.out / STATE_FILE
-        if not path.is_file():
-            raise DmpcError(f"resume: no saved run to resume: {path} not found")
-        try:
-            blob = path.read_bytes()
-            tensors = st_load(blob)
-            header = safetensors_metadata(blob)
-            doc = json.loads(header["json"])
-        except (SafetensorError, KeyError, ValueError, OSError) as exc:
-            raise DmpcError(f"resume: {path} is not a readable training state ({exc})") from None
-        if header.get("format") != STATE_FORMAT or doc.get("format_version") != STATE_VERSION:
-            raise DmpcError(f"resume: {path} is not a dmpc training state of version {STATE_VERSION}")
+        tensors, doc = read_state_file(path, STATE_FORMAT, STATE_VERSION, "training state")
         if doc["config_sha256"] != self.cfg.sha256():
             saved = doc["config"]
             mine = self.cfg.model_dump(mode="json")
