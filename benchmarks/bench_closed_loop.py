@@ -7,7 +7,8 @@
 Suites:
   targets     walk; energy vs the no-planning baseline; joint position N and P (rear-calf means)
   ablation    joint_position_neg with 1 / 10 / 100 candidates x guidance off/on x constraints off/on
-  deployment  the forward / turn / backward schedule under configs A, D, E, DDIM-3 and the default (m=3)
+  deployment  the forward / turn / backward schedule under configs A, D, E, DDIM-3, E with the old
+              repeated-row warm start, and m=3
 Results land in runs/bench/<suite>/<case>/ (summary.json, steps.csv); the table is printed and
 written to runs/bench/<suite>/table.md.
 """
@@ -53,7 +54,9 @@ def suite(name: str) -> list[tuple[str, str, list[str]]]:
     if name == "deployment":
         return [(f"config {c}", "tasks/walk.yaml", [f"planner=config_{c}", SCHEDULE]) for c in ("A", "D", "E")] + [
             ("DDIM 3 steps", "tasks/walk.yaml", ["planner=ddim3", SCHEDULE]),
-            ("default (D=3 m=3 refresh)", "tasks/walk.yaml", [SCHEDULE])]
+            ("config E, warm_tail repeat", "tasks/walk.yaml", ["planner=config_E", "planner.warm_tail=repeat",
+                                                              SCHEDULE]),
+            ("D=3 m=3 refresh", "tasks/walk.yaml", ["planner.cache_skip=3", SCHEDULE])]
     raise SystemExit(f"unknown suite {name!r}; valid: targets, ablation, deployment")
 
 

@@ -96,6 +96,6 @@ def build_planner(task: Task, loaded: LoadedCheckpoint) -> Planner:
     sampler = DiffusionSampler(
         loaded.wrapper, make_scheduler(task, loaded), objective.reward, objective.constraints, loaded.layout,
         loaded.dt, n_candidates=p.n_candidates, guidance_scale=p.guidance_scale, guidance=p.guidance,
-        projection=p.projection)
+        projection=p.projection, warm_tail=p.warm_tail)
     return Planner(sampler=sampler, objective=objective, layout=loaded.layout, horizon=loaded.horizon,
                    dt=loaded.dt, device=device)

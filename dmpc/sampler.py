@@ -20,6 +20,15 @@ units, d tau = scale * dx:
 i.e. the physical covariance of the reverse transition is diag(scale**2) * Sigma_k.
 Sigma_k = ``scheduler.posterior_variance(k)`` is the variance of q(x_prev | x_k, x_0); it is 0 on
 the step that lands on x_0, so the last step is never guided (its reward gradient is not computed).
+
+Warm starts. A warm start is the previous plan shifted in time; only its first ``warm_rows`` rows
+are real, the rest is padding the shift left behind (with H = 11 and D = 3, 8 of the 12 rows).
+Noised to step K-m = 3 of 10 and denoised for 3 steps, a padded tail of repeated rows is never
+regrown into a gait and the robot stops. With ``warm_tail="prior"`` (the default) the sampler
+fills those rows with the model's own x0 prediction from pure noise at the first step of the
+full schedule, the initial state imposed and the first step's guidance applied (one extra model
+call on E rows and one reward gradient); with ``"repeat"`` the padding is kept as given.
+On the Go2 prior, m = 7 warm starts walk only with the prior's tail (docs/runtime.md).
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import torch
 
@@ -50,6 +59,8 @@ class RewardResult(Protocol):
 
 
 RewardFn = Callable[[Trajectory], Any]  # returns an object satisfying RewardResult
+WarmTail = Literal["prior", "repeat"]
+WARM_TAILS: tuple[str, ...] = ("prior", "repeat")
 
 
 @dataclass
@@ -99,6 +110,7 @@ class DiffusionSampler:
         guidance_scale: float = 1.0,
         guidance: bool = True,
         projection: bool = True,
+        warm_tail: WarmTail = "prior",
     ) -> None:
         if layout.dim != wrapper.dim:
             raise DmpcError(f"layout has D = {layout.dim} columns but the model was built for {wrapper.dim}")
@@ -112,9 +124,12 @@ class DiffusionSampler:
                                             and callable(getattr(constraints, "violation", None))):
             raise DmpcError(f"constraints must be a ConstraintSet (project, violation) or None, "
                             f"got {type(constraints).__name__}")
+        if warm_tail not in WARM_TAILS:
+            raise DmpcError(f"warm_tail must be one of {', '.join(WARM_TAILS)}, got {warm_tail!r}")
         state_idx = layout.indices("state")
         if not state_idx:
             raise DmpcError("layout has no state fields; the initial state cannot be imposed")
+        self.warm_tail = warm_tail
         self.wrapper = wrapper
         self.scheduler = scheduler
         self.reward = reward
@@ -174,8 +189,26 @@ class DiffusionSampler:
         step = (self.guidance_scale * sigma_k) * self.wrapper.scale.square()  # (D,) physical covariance * lambda
         return tau + step * grad, torch.isfinite(grad).all()
 
+    def prior_tail(self, s0: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        """(E, S) -> (B, H, D) normalized: the model's x0 prediction from noise at the schedule's first step.
+
+        One prediction per environment (the model runs on E rows, not B), the initial state imposed on
+        row 0 of the noise so that it continues from it, repeated for the N candidates; with guidance
+        on, each candidate then takes that first step's guidance update (Sigma_k of the noisiest step).
+        Used to fill the rows of a warm start that the shifted plan does not cover.
+        """
+        wrapper, N = self.wrapper, self.n_candidates
+        E, H, D = s0.shape[0], self.horizon, self.layout.dim
+        noise = torch.randn((E, H, D), generator=generator, device=s0.device, dtype=wrapper.dtype)
+        x = wrapper.normalize(self._impose_s0(wrapper.unnormalize(noise), s0.to(wrapper.dtype)))
+        k = self.scheduler.timesteps_from(0)[0]
+        x0 = wrapper.model(x, torch.full((E,), k, dtype=torch.long, device=s0.device)).repeat_interleave(N, dim=0)
+        if self.guidance:  # the first step's guidance, so the tail is not blind to the task
+            x0 = wrapper.normalize(self.apply_guidance(wrapper.unnormalize(x0), k)[0])
+        return x0
+
     def _check_inputs(self, s0: torch.Tensor, warm_start: torch.Tensor | None, skip_steps: int,
-                      generator: torch.Generator | None) -> None:
+                      generator: torch.Generator | None, warm_rows: int | None = None) -> None:
         if s0.ndim != 2 or s0.shape[1] != self.state_dim or s0.shape[0] < 1:
             raise DmpcError(f"s0 must be (E, {self.state_dim}) (the layout's state columns), got {tuple(s0.shape)}")
         if s0.device != self.wrapper.device:
@@ -188,20 +221,25 @@ class DiffusionSampler:
         elif warm_start.shape != (s0.shape[0], self.horizon, self.layout.dim):
             raise DmpcError(f"warm_start must be (E, H, D) = ({s0.shape[0]}, {self.horizon}, {self.layout.dim}), "
                             f"got {tuple(warm_start.shape)}")
+        if warm_rows is not None and (isinstance(warm_rows, bool) or not isinstance(warm_rows, int)
+                                      or not 1 <= warm_rows <= self.horizon):
+            raise DmpcError(f"warm_rows must be an integer in 1..{self.horizon}, got {warm_rows!r}")
 
     # -- Algorithm 1 ----------------------------------------------------------------------------
     @torch.no_grad()
     def plan(self, s0: torch.Tensor, warm_start: torch.Tensor | None = None, skip_steps: int = 0,
-             generator: torch.Generator | None = None) -> PlanResult:
+             generator: torch.Generator | None = None, warm_rows: int | None = None) -> PlanResult:
         """Plan from initial states ``s0`` (E, S); optionally warm-start from ``warm_start`` (E, H, D).
 
         ``skip_steps`` = m: the number of the scheduler's ``num_inference_steps`` reverse steps that
         the warm start replaces; the given trajectory is noised to ``scheduler.timesteps_from(m)[0]``
         and the remaining ``num_inference_steps - m`` steps run. (Shifting the previous plan in
-        time is the caller's job.) A seeded ``generator`` (on s0's device) makes the plan repeatable.
+        time is the caller's job.) ``warm_rows``: how many leading rows of the warm start are real
+        (None: all); with ``warm_tail="prior"`` the others are replaced by :meth:`prior_tail`.
+        A seeded ``generator`` (on s0's device) makes the plan repeatable.
         Raises NonFinitePlanError when the model, the reward or its gradient goes NaN/inf.
         """
-        self._check_inputs(s0, warm_start, skip_steps, generator)
+        self._check_inputs(s0, warm_start, skip_steps, generator, warm_rows)
         wrapper, sch, N = self.wrapper, self.scheduler, self.n_candidates
         E, H, D = s0.shape[0], self.horizon, self.layout.dim
         B = E * N
@@ -219,6 +257,8 @@ class DiffusionSampler:
             x = noise
         else:
             x0_warm = wrapper.normalize(warm_start.to(dtype)).repeat_interleave(N, dim=0)  # (B, H, D)
+            if warm_rows is not None and warm_rows < H and self.warm_tail == "prior":  # 0a. regrow the tail
+                x0_warm = torch.cat([x0_warm[:, :warm_rows], self.prior_tail(s0, generator)[:, warm_rows:]], 1)
             x = sch.add_noise(x0_warm, noise, timesteps[0])
         tau = self._impose_s0(wrapper.unnormalize(x), s0_rep)  # (B, H, D) physical
 

@@ -28,8 +28,11 @@ class PlannerSpec(_Strict):
     guidance_scale: float = Field(1.0, ge=0.0, description="lambda in tau += lambda * Sigma_k * grad R")
     projection: bool = True
     replan_margin: int = Field(3, ge=0, description="D: actions executed from the old plan while replanning")
-    cache_skip: int = Field(3, ge=0, description="m: denoising steps skipped by the warm start")
+    cache_skip: int = Field(7, ge=0, description="m: denoising steps skipped by the warm start")
     cache_refresh: bool = Field(True, description="plan from noise again on a command change")
+    warm_tail: Literal["prior", "repeat"] = Field(
+        "prior", description="fill the rows a shifted warm start lacks from the prior's one-shot prediction, "
+                             "or repeat the plan's last row")
     refresh_every: int = Field(0, ge=0, description="also plan from noise every this many plans (0: never)")
     device: str = Field("auto", description="'auto', 'cpu', 'cuda' or 'cuda:N'")
     cpu_threads: int | None = Field(1, ge=1, description="torch intra-op threads when planning on the CPU "

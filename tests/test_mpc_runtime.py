@@ -35,6 +35,7 @@ class Call:
     s0: torch.Tensor
     warm_start: torch.Tensor | None
     skip_steps: int
+    warm_rows: int | None = None
 
 
 class FakeSampler:
@@ -56,9 +57,10 @@ class FakeSampler:
         self.threads: list[str] = []
 
     def plan(self, s0: torch.Tensor, warm_start: torch.Tensor | None = None, skip_steps: int = 0,
-             generator: torch.Generator | None = None) -> PlanBuffer:
+             generator: torch.Generator | None = None, warm_rows: int | None = None) -> PlanBuffer:
         pid = len(self.calls)
-        self.calls.append(Call(pid, s0.clone(), None if warm_start is None else warm_start.clone(), skip_steps))
+        self.calls.append(Call(pid, s0.clone(), None if warm_start is None else warm_start.clone(), skip_steps,
+                               warm_rows))
         self.threads.append(threading.current_thread().name)
         self.entered[pid].set()
         if pid in self.gated:
@@ -194,6 +196,7 @@ def test_warm_start_is_the_previous_plan_shifted_by_the_elapsed_ticks() -> None:
         shift = 8  # plans are made 8 ticks apart
         expected = torch.cat([prev[:, shift:], prev[:, -1:].expand(-1, shift, -1)], dim=1)
         assert torch.equal(call.warm_start, expected)
+        assert call.warm_rows == 12 - shift  # the sampler is told which rows are the old plan's own
         prev = ctrl_plan(sampler, call.plan_id)
     st = ctrl.stats()
     assert st["cold_plans"] == 1 and st["warm_plans"] == st["plans"] - 1

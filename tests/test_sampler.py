@@ -255,6 +255,54 @@ def test_warm_start_is_used(toy: Toy) -> None:
     assert d_near < 0.35 * d_cold, (d_near, d_cold)
 
 
+def test_prior_tail_costs_one_model_call_at_the_first_step(toy: Toy) -> None:
+    s0 = s0_batch(toy, 2)
+    warm = toy.data[:2].clone()
+    warm[:, 0, :4] = s0
+    for tail, rows, expected in [("prior", 4, [10, 3, 2, 1]), ("prior", None, [3, 2, 1]), ("prior", H, [3, 2, 1]),
+                                 ("repeat", 4, [3, 2, 1])]:
+        counter = CountCalls(toy.wrapper.model)
+        try:
+            make(toy, n_candidates=4, warm_tail=tail).plan(s0, warm_start=warm, skip_steps=7, generator=gen(15),
+                                                           warm_rows=rows)
+        finally:
+            counter.close()
+        assert counter.k == expected, (tail, rows)
+
+
+def test_prior_tail_regrows_the_padding_of_a_shifted_plan(toy: Toy) -> None:
+    """The rows a shift padded (repeats of the last row) break the dynamics; the prior's tail does not.
+
+    Three low-noise steps only partly repair a padded tail (residual ~1.5x a cold plan's on this toy);
+    with the prior's tail the warm plan's residual is a cold plan's.
+    """
+    shift, rows = 6, H - 6
+    real = toy.data[100:900:100].clone()  # (8, H, D)
+    s0 = real[:, 0, :4].clone()
+    padded = real.clone()
+    padded[:, rows:] = real[:, rows - 1:rows]
+    resid = {}
+    for tail in ("repeat", "prior"):
+        res = make(toy, n_candidates=8, guidance=False, warm_tail=tail).plan(
+            s0, warm_start=padded, skip_steps=7, generator=gen(16), warm_rows=rows)
+        resid[tail] = toy.system.dynamics_residual(res.candidates.flatten(0, 1))[:, rows - 1:].mean()
+        assert torch.allclose(res.candidates[:, :, 0, :4], s0[:, None].expand(-1, 8, -1))
+    cold = make(toy, n_candidates=8, guidance=False).plan(s0, generator=gen(16)).candidates
+    resid["cold"] = toy.system.dynamics_residual(cold.flatten(0, 1)).mean()
+    assert resid["prior"] < 0.8 * resid["repeat"], resid
+    assert resid["prior"] < 1.3 * resid["cold"], resid
+    assert shift + rows == H
+
+
+def test_warm_tail_and_warm_rows_are_validated(toy: Toy) -> None:
+    with pytest.raises(DmpcError, match="warm_tail must be one of prior, repeat"):
+        make(toy, warm_tail="zeros")
+    s0 = s0_batch(toy, 1)
+    for rows in (0, H + 1, 2.5):
+        with pytest.raises(DmpcError, match="warm_rows"):
+            make(toy).plan(s0, warm_start=toy.data[:1].clone(), skip_steps=1, warm_rows=rows)  # type: ignore[arg-type]
+
+
 def test_skip_steps_is_validated(toy: Toy) -> None:
     smp = make(toy, DDIMScheduler(K, 3), n_candidates=2)
     s0 = s0_batch(toy, 1)

@@ -71,3 +71,7 @@ class PlanBuffer:
     def shifted(self, tick: int) -> torch.Tensor:
         """(E, H+1, D) warm start for a plan made at ``tick``: shifted by ``tick - origin`` rows."""
         return shift_trajectory(self.trajectory, max(self.index(tick), 0))
+
+    def kept_rows(self, tick: int) -> int:
+        """How many leading rows of ``shifted(tick)`` are the plan's own (the rest repeat its last row)."""
+        return max(self.horizon + 1 - max(self.index(tick), 0), 1)

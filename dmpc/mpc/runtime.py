@@ -23,7 +23,8 @@ its a_0 is applied at the same tick. One plan is in flight at a time, so D <= H 
 Early-step caching. With ``cache_skip = m > 0`` a new plan is warm-started: the plan it follows
 (the most recent accepted one) is shifted in time by the ticks elapsed since its origin, the end
 padded by repeating its last row, and the sampler noises it to step K-m and runs only the last
-K - m denoising steps (``skip_steps = m``). A *cold* plan starts from noise and runs all K steps.
+K - m denoising steps (``skip_steps = m``). The sampler is told how many leading rows are real
+(``warm_rows``), so it can fill the padding from its prior instead (``DiffusionSampler.warm_tail``). A *cold* plan starts from noise and runs all K steps.
 A plan is cold when there is no previous plan, when m = 0, after a non-finite plan, when
 ``cache_refresh`` is on and the command changed (the command columns of the new state, or the
 ``command`` passed to ``act``, differ by more than ``command_tol`` in any env from those the
@@ -85,8 +86,11 @@ class Planner(Protocol):
     """What the controller needs from a sampler (``dmpc.sampler.DiffusionSampler`` satisfies it)."""
 
     def plan(self, s0: torch.Tensor, warm_start: torch.Tensor | None = None, skip_steps: int = 0,
-             generator: torch.Generator | None = None) -> Any:
-        """(E, S) [, (E, H+1, D)] -> an object with ``.trajectory`` (E, H+1, D)."""
+             generator: torch.Generator | None = None, warm_rows: int | None = None) -> Any:
+        """(E, S) [, (E, H+1, D)] -> an object with ``.trajectory`` (E, H+1, D).
+
+        ``warm_rows``: the number of leading rows of ``warm_start`` that come from the previous plan.
+        """
         ...
 
 
@@ -343,6 +347,7 @@ class MPCController:
             cold, reason = self._plan_kind(t, cmd)
             self._counters.refresh_reasons[reason] = self._counters.refresh_reasons.get(reason, 0) + 1
             self._start(s, cmd, cold=cold, warm=None if cold else active.shifted(t),
+                        warm_rows=active.kept_rows(t),
                         synchronous=self.mode == "lockstep")
             self._consume(t)  # D = 0: due now (and a lockstep sampler error surfaces here, at once)
         active = self._active
@@ -469,7 +474,7 @@ class MPCController:
         return False, "warm"
 
     def _start(self, s0: torch.Tensor, cmd: torch.Tensor | None, *, cold: bool, warm: torch.Tensor | None,
-               synchronous: bool) -> _Job:
+               synchronous: bool, warm_rows: int | None = None) -> _Job:
         c = self._counters
         c.plans += 1
         if cold:
@@ -483,7 +488,7 @@ class MPCController:
         job = _Job(plan_id=self._next_id, origin=self._tick, due=self._tick + self.replan_margin, cold=cold,
                    command=cmd)
         self._next_id += 1
-        run = self._make_runner(s0, None if cold else warm, skip)
+        run = self._make_runner(s0, None if cold else warm, skip, None if cold else warm_rows)
         if synchronous:
             job.outcome = run()
         else:
@@ -491,7 +496,8 @@ class MPCController:
         self._job = job
         return job
 
-    def _make_runner(self, s0: torch.Tensor, warm: torch.Tensor | None, skip: int) -> Callable[[], _Outcome]:
+    def _make_runner(self, s0: torch.Tensor, warm: torch.Tensor | None, skip: int,
+                     warm_rows: int | None = None) -> Callable[[], _Outcome]:
         """The sampler call as a closure (run inline in lockstep mode, on the planning thread in realtime)."""
         sampler, generator = self.sampler, self._generator
         plan_dev = self._plan_device(s0)
@@ -505,7 +511,7 @@ class MPCController:
             finite = False
             try:
                 result = sampler.plan(s0.to(plan_dev), warm_start=None if warm is None else warm.to(plan_dev),
-                                      skip_steps=skip, generator=generator)
+                                      skip_steps=skip, generator=generator, warm_rows=warm_rows)
                 traj = result.trajectory
                 if not isinstance(traj, torch.Tensor):
                     raise DmpcError(f"the sampler's result has no trajectory tensor ({type(traj).__name__})")
