@@ -24,7 +24,8 @@ Early-step caching. With ``cache_skip = m > 0`` a new plan is warm-started: the 
 (the most recent accepted one) is shifted in time by the ticks elapsed since its origin, the end
 padded by repeating its last row, and the sampler noises it to step K-m and runs only the last
 K - m denoising steps (``skip_steps = m``). The sampler is told how many leading rows are real
-(``warm_rows``), so it can fill the padding from its prior instead (``DiffusionSampler.warm_tail``). A *cold* plan starts from noise and runs all K steps.
+(``warm_rows``), so it can fill the padding from its prior instead (``DiffusionSampler.warm_tail``).
+A *cold* plan starts from noise and runs all K steps.
 A plan is cold when there is no previous plan, when m = 0, after a non-finite plan, when
 ``cache_refresh`` is on and the command changed (the command columns of the new state, or the
 ``command`` passed to ``act``, differ by more than ``command_tol`` in any env from those the
