@@ -47,6 +47,24 @@ def test_transformer_shapes() -> None:
     assert out.shape == (4, 12, 60)
 
 
+@pytest.mark.parametrize("horizon", [5, 12, 15, 16, 20])
+@pytest.mark.parametrize("train", [False, True])
+def test_transformer_padded_attention_matches_the_torch_modules(horizon: int, train: bool) -> None:
+    """The padded, masked forward equals nn.TransformerEncoder's own, values and gradients."""
+    torch.manual_seed(0)
+    model = build_model("transformer", horizon, 6, width=32, depth=2, heads=4).train(train)
+    x = torch.randn(3, horizon, 6, requires_grad=True)
+    k = torch.tensor([1, 4, 9])
+    fast = model(x, k)
+    (g_fast,) = torch.autograd.grad(fast.square().sum(), x)
+    e = model.step_embed(k)[:, None, :]
+    h = model.encoder(torch.cat([e, model.inp(x) + model.pos + e], dim=1))[:, 1:]
+    ref = model.out(model.norm(h))
+    (g_ref,) = torch.autograd.grad(ref.square().sum(), x)
+    assert torch.allclose(fast, ref, atol=1e-5), (fast - ref).abs().max()
+    assert torch.allclose(g_fast, g_ref, atol=1e-4), (g_fast - g_ref).abs().max()
+
+
 @pytest.mark.parametrize("name", ["unet", "transformer", "mlp"])
 def test_step_embedding_changes_output(name: str) -> None:
     torch.manual_seed(0)

@@ -8,11 +8,21 @@ Each step of the trajectory is one token::
 
 ``e_k`` is an MLP over the sinusoidal embedding of the diffusion step; it is both added to every
 token and given as an extra token that every step can attend to.
+
+Speed. The encoder layers are ``nn.TransformerEncoderLayer`` modules (so checkpoints hold their
+usual parameter names), but without dropout the forward pass runs them through :func:`_layer`,
+which pads the sequence to a multiple of 16 tokens and masks the padding out of the attention:
+PyTorch's CPU softmax is ~10x slower over 13 keys than over 16, and that made up a quarter of a
+16-candidate forward pass (``python benchmarks/bench_model.py``). The output is the same as the
+modules' own forward to float precision (tests/test_unet.py).
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from dmpc.diffusion.denoiser import Denoiser, SinusoidalEmbedding
@@ -44,6 +54,38 @@ class TrajectoryTransformer(Denoiser):
         """(B, L, D) normalized noisy trajectory, (B,) steps -> (B, L, D) normalized x0 prediction."""
         self.check_input(x_k, k)
         e = self.step_embed(k)[:, None, :]  # (B, 1, W)
-        h = self.inp(x_k) + self.pos + e
-        h = self.encoder(torch.cat([e, h], dim=1))[:, 1:]
-        return self.out(self.norm(h))
+        h = torch.cat([e, self.inp(x_k) + self.pos + e], dim=1)  # (B, L+1, W)
+        if self.training and self.encoder.layers[0].dropout.p > 0:
+            h = self.encoder(h)
+        else:
+            n = h.shape[1]
+            padded = -(-n // PAD_TOKENS) * PAD_TOKENS
+            mask = h.new_zeros(1, 1, padded)  # additive attention bias over the keys: -inf on padding
+            if padded > n:
+                mask[..., n:] = float("-inf")
+                h = torch.cat([h, h.new_zeros(h.shape[0], padded - n, h.shape[2])], dim=1)
+            for layer in self.encoder.layers:
+                h = _layer(layer, h, mask)
+            h = h[:, :n]
+        return self.out(self.norm(h[:, 1:]))
+
+
+PAD_TOKENS = 16
+
+
+def _layer(layer: nn.TransformerEncoderLayer, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """One pre-norm encoder layer without dropout, from the module's own parameters; (B, T, W) -> (B, T, W).
+
+    ``mask`` (1, 1, T) is added to the attention logits of every query (0 for real keys, -inf for padding).
+    """
+    B, T, W = x.shape
+    attn = layer.self_attn
+    heads = attn.num_heads
+    y = F.layer_norm(x, (W,), layer.norm1.weight, layer.norm1.bias, layer.norm1.eps)
+    qkv = F.linear(y, attn.in_proj_weight, attn.in_proj_bias).view(B, T, 3, heads, W // heads)
+    q, k, v = qkv.permute(2, 0, 3, 1, 4).reshape(3, B * heads, T, W // heads)  # each (B*heads, T, W/heads)
+    logits = torch.baddbmm(mask, q, k.transpose(1, 2), alpha=1.0 / math.sqrt(W // heads))
+    o = torch.bmm(torch.softmax(logits, dim=-1), v).view(B, heads, T, -1).transpose(1, 2).reshape(B, T, W)
+    x = x + F.linear(o, attn.out_proj.weight, attn.out_proj.bias)
+    y = F.layer_norm(x, (W,), layer.norm2.weight, layer.norm2.bias, layer.norm2.eps)
+    return x + layer.linear2(F.gelu(layer.linear1(y)))
