@@ -3,12 +3,15 @@
     python benchmarks/bench_closed_loop.py --suite targets --episodes 20 --seconds 20
     python benchmarks/bench_closed_loop.py --suite ablation --episodes 4 --seconds 10
     python benchmarks/bench_closed_loop.py --suite deployment --episodes 4
+    python benchmarks/bench_closed_loop.py --suite finetune --finetuned runs/finetune/walk --episodes 100 --num-envs 50
 
 Suites:
   targets     walk; energy vs the no-planning baseline; joint position N and P (rear-calf means)
   ablation    joint_position_neg with 1 / 10 / 100 candidates x guidance off/on x constraints off/on
   deployment  the forward / turn / backward schedule under configs A, D, E, DDIM-3, E with the old
               repeated-row warm start, and m=3
+  finetune    Table II: the shipped prior vs --finetuned at 0.5 / 0.7 / 1.0 m/s forward, under the robot's
+              domain randomization (the paper's ranges) at evaluation
 Results land in runs/bench/<suite>/<case>/ (summary.json, steps.csv); the table is printed and
 written to runs/bench/<suite>/table.md.
 """
@@ -30,7 +33,7 @@ REAR_CALVES = ("RR_calf", "RL_calf")
 SCHEDULE = "env.command.mode=schedule"
 
 
-def suite(name: str) -> list[tuple[str, str, list[str]]]:
+def suite(name: str, finetuned: str | None = None) -> list[tuple[str, str, list[str]]]:
     if name == "targets":
         return [
             ("walk", "tasks/walk.yaml", []),
@@ -57,7 +60,16 @@ def suite(name: str) -> list[tuple[str, str, list[str]]]:
             ("config E, warm_tail repeat", "tasks/walk.yaml", ["planner=config_E", "planner.warm_tail=repeat",
                                                               SCHEDULE]),
             ("D=3 m=3 refresh", "tasks/walk.yaml", ["planner.cache_skip=3", SCHEDULE])]
-    raise SystemExit(f"unknown suite {name!r}; valid: targets, ablation, deployment")
+    if name == "finetune":
+        if not finetuned:
+            raise SystemExit("--suite finetune needs --finetuned <checkpoint folder>")
+        cases = []
+        for v in (0.5, 0.7, 1.0):
+            dr = ["+env.randomization.enabled=true", f"env.command.value=[{v},0.0,0.0]"]
+            cases.append((f"{v} m/s pretrained", "tasks/walk.yaml", dr))
+            cases.append((f"{v} m/s finetuned", "tasks/walk.yaml", [*dr, f"checkpoint={finetuned}"]))
+        return cases
+    raise SystemExit(f"unknown suite {name!r}; valid: targets, ablation, deployment, finetune")
 
 
 def rear_calf_mean(summary: dict[str, Any]) -> float | None:
@@ -95,11 +107,12 @@ def main() -> None:
     p.add_argument("--num-envs", type=int, default=4)
     p.add_argument("--checkpoint", default=None, help="override every task's checkpoint")
     p.add_argument("--only", default=None, help="run only cases whose label contains this")
+    p.add_argument("--finetuned", default=None, help="the finetuned checkpoint folder (--suite finetune)")
     args = p.parse_args()
     root = Path("runs/bench") / args.suite
     lines = ["| case | stability | E_v | energy J/m | rear calf mean | violation planned | violation executed "
              "| plan p50 / p99 ms | extra |", "|---|---|---|---|---|---|---|---|---|"]
-    for label, task_file, overrides in suite(args.suite):
+    for label, task_file, overrides in suite(args.suite, args.finetuned):
         if args.only and args.only not in label:
             continue
         seconds = 9.0 if args.suite == "deployment" else args.seconds

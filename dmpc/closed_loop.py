@@ -114,6 +114,8 @@ def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Ca
     with csv_path.open("w", newline="") as fh:
         csv.writer(fh).writerow(STEP_COLUMNS)
 
+    reward = objective.reward
+    base_weights = dict(reward.weights) if run.weight_schedule else {}
     ep_index = 0
     while ep_index < run.episodes:
         n = min(run.num_envs, run.episodes - ep_index)
@@ -129,10 +131,19 @@ def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Ca
         controller = MPCController.from_spec(planner.sampler, layout, spec.planner, mode="lockstep",
                                              seed=spec.seed + ep_index)
         state_t = torch.as_tensor(np.stack(states), dtype=torch.float32, device=planner.device)
+        weights = {**base_weights, **run.weights_at(0.0)}
+        if weights:
+            reward.set_weights(weights)
         try:
             controller.reset(state_t)
             t0 = time.perf_counter()
             for step in range(steps_per_episode):
+                if run.weight_schedule:  # a changed objective makes the cached plan stale: plan cold next
+                    now = {**base_weights, **run.weights_at(step * dt)}
+                    if now != weights:
+                        weights = now
+                        reward.set_weights(weights)
+                        controller.request_refresh()
                 state_t = torch.as_tensor(np.stack(states), dtype=torch.float32, device=planner.device)
                 action = controller.act(state_t)
                 if controller.last_result is not last_scored:
@@ -179,6 +190,8 @@ def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Ca
             controller.close()
             for env in envs:
                 env.close()
+            if base_weights:
+                reward.set_weights(base_weights)
         _score_executed(rec, objective, layout, dt, H, executed_terms, viol_exec)
         with csv_path.open("a", newline="") as fh:
             csv.writer(fh).writerows(rec.csv_rows)

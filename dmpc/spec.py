@@ -6,6 +6,7 @@ names the YAML key path, e.g. ``planner.n_candidates: Input should be greater th
 
 from __future__ import annotations
 
+import math
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -73,6 +74,31 @@ class RunSpec(_Strict):
     output_dir: str | None = None
     video: bool = False
     live: bool = True
+    weight_schedule: dict[str, list[tuple[float, float]]] = Field(
+        default_factory=dict,
+        description="reward weights that change during an episode: term -> [[t_s, weight], ...]; from t_s "
+                    "on the term has that weight (before the first breakpoint, its task weight)")
+
+    @model_validator(mode="after")
+    def _check_schedule(self) -> RunSpec:
+        for name, points in self.weight_schedule.items():
+            times = [t for t, _ in points]
+            if not points:
+                raise ValueError(f"weight_schedule.{name}: give at least one [t_s, weight] breakpoint")
+            if any(not (math.isfinite(t) and t >= 0) for t in times) or times != sorted(set(times)):
+                raise ValueError(f"weight_schedule.{name}: times must be >= 0 and strictly increasing, got {times}")
+            if any(not math.isfinite(w) for _, w in points):
+                raise ValueError(f"weight_schedule.{name}: weights must be finite")
+        return self
+
+    def weights_at(self, t: float) -> dict[str, float]:
+        """The scheduled weight of every scheduled term at episode time ``t`` (s); unscheduled yet: absent."""
+        out: dict[str, float] = {}
+        for name, points in self.weight_schedule.items():
+            for t_i, w in points:
+                if t + 1e-9 >= t_i:
+                    out[name] = w
+        return out
 
 
 class TaskSpec(_Strict):
@@ -89,6 +115,14 @@ class TaskSpec(_Strict):
     constraints: dict[str, ConstraintSpec] = Field(default_factory=dict)
     env: dict[str, Any] = Field(default_factory=dict, description="robot env config, checked by the robot")
     run: RunSpec = Field(default_factory=RunSpec)
+
+    @model_validator(mode="after")
+    def _scheduled_terms_exist(self) -> TaskSpec:
+        for name in self.run.weight_schedule:
+            if name not in self.rewards:
+                valid = ", ".join(sorted(self.rewards)) or "(no reward terms)"
+                raise ValueError(f"run.weight_schedule.{name}: no such reward term; valid: {valid}")
+        return self
 
 
 def parse_task(data: dict[str, Any], source: str = "task") -> TaskSpec:

@@ -251,6 +251,19 @@ def test_command_given_to_act_is_compared_too() -> None:
     assert ["warm" if c.warm_start is not None else "cold" for c in sampler.calls] == ["cold", "cold", "warm", "warm"]
 
 
+def test_request_refresh_makes_only_the_next_plan_cold() -> None:
+    sampler = FakeSampler(11)
+    ctrl = make(sampler, 11, 3, m=7)
+    ctrl.reset(state_at(0, 2))
+    for t in range(8 * 4 + 1):  # plans at ticks 0, 8, ..., 32
+        if t == 12:
+            ctrl.request_refresh()  # e.g. the objective changed between plans
+        ctrl.act(state_at(t, 2))
+    kinds = ["warm" if c.warm_start is not None else "cold" for c in sampler.calls]
+    assert kinds == ["cold", "warm", "cold", "warm", "warm"]
+    assert ctrl.stats()["refresh_reasons"]["requested"] == 1
+
+
 def test_refresh_every_n_plans() -> None:
     sampler = FakeSampler(11)
     ctrl = make(sampler, 11, 3, m=7, refresh_every=3)

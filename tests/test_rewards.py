@@ -430,6 +430,16 @@ def test_composite_weighted_sum_terms_and_shares() -> None:
     assert res.means()["c"] == pytest.approx(-1.0)
 
 
+def test_composite_set_weights_changes_the_sum() -> None:
+    comp = CompositeReward([("a", 1.0, _const_term([1.0, 2.0])), ("b", 0.0, _const_term([10.0, 20.0]))])
+    traj = make_traj(batch=2)
+    comp.set_weights({"a": 0.0, "b": 2.0})
+    torch.testing.assert_close(comp(traj).total, torch.tensor([20.0, 40.0]))
+    assert comp.weights == {"a": 0.0, "b": 2.0} and comp.names == ["a", "b"]
+    with pytest.raises(DmpcError, match="rewards.c: no such term; valid: a, b"):
+        comp.set_weights({"c": 1.0})
+
+
 def test_composite_nan_detection_names_term_and_rows() -> None:
     comp = CompositeReward([("ok", 1.0, _const_term([0.0, 0.0, 0.0])),
                             ("bad", 1.0, _const_term([0.0, math.nan, math.inf]))])

@@ -120,3 +120,19 @@ def test_task_outside_the_repo_uses_packaged_base(tmp_path: Path) -> None:
     task = load_task(tmp_path / "tasks" / "t.yaml")
     assert task.spec.rewards["mine"].weight == 0.1
     assert task.spec.planner.horizon == 11  # from the packaged base
+
+
+def test_weight_schedule_is_piecewise_constant(repo: Path) -> None:
+    task = load_task(repo / "tasks/height_transition.yaml")
+    run = task.spec.run
+    assert run.weights_at(0.0) == {} and run.weights_at(3.99) == {}
+    assert run.weights_at(4.0) == {"height_nominal": 0.0, "height": 200.0} == run.weights_at(9.0)
+
+
+@pytest.mark.parametrize(("override", "needle"), [
+    ("+run.weight_schedule.heigt=[[1.0,2.0]]", "run.weight_schedule.heigt: no such reward term; valid: height,"),
+    ("run.weight_schedule.height=[[4.0,1.0],[2.0,0.0]]", "strictly increasing"),
+    ("run.weight_schedule.height=[]", "at least one"),
+])
+def test_bad_weight_schedule_names_the_key(repo: Path, override: str, needle: str) -> None:
+    assert needle in _err(repo / "tasks/height_transition.yaml", [override])

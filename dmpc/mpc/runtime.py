@@ -30,8 +30,9 @@ A plan is cold when there is no previous plan, when m = 0, after a non-finite pl
 ``cache_refresh`` is on and the command changed (the command columns of the new state, or the
 ``command`` passed to ``act``, differ by more than ``command_tol`` in any env from those the
 previous plan was made under), when ``refresh_every = N > 0`` and the last N - 1 plans were all
-warm (so with no other refresh plans 0, N, 2N, ... are cold), or when the previous plan is
-older than H ticks (nothing of it is left to reuse). Refreshing is all-or-nothing over the E envs.
+warm (so with no other refresh plans 0, N, 2N, ... are cold), after ``request_refresh()`` (the
+caller changed the objective), or when the previous plan is older than H ticks (nothing of it is
+left to reuse). Refreshing is all-or-nothing over the E envs.
 The paper's deployment configs are (D, m, refresh) = A (0, 0, -), B (0, 7, off), D (3, 7, off),
 E (3, 7, on); C is D = 0 with a 3-step DDIM sampler.
 
@@ -265,6 +266,7 @@ class MPCController:
         self._active: PlanBuffer | None = None
         self._job: _Job | None = None
         self._force_cold = False
+        self._refresh_requested = False
         self._warm_run = 0  # consecutive warm plans started since the last cold one
         self._next_id = 0
         self._counters = _Counters()
@@ -307,6 +309,10 @@ class MPCController:
         return self._job is not None
 
     # -- public API -------------------------------------------------------------------------------
+    def request_refresh(self) -> None:
+        """Make the next plan cold (e.g. the objective changed, so the cached plan is stale)."""
+        self._refresh_requested = True
+
     def reset(self, state0: torch.Tensor, command: torch.Tensor | None = None, seed: int | None = None) -> None:
         """Start an episode: plan cold from ``state0`` (E, S) (blocking) and make it active at tick 0.
 
@@ -466,6 +472,8 @@ class MPCController:
             return True, "no_cache"
         if self._force_cold:
             return True, "non_finite"
+        if self._refresh_requested:
+            return True, "requested"
         if self.cache_refresh and self._command_changed(cmd, active.command):
             return True, "command"
         if self.refresh_every > 0 and self._warm_run >= self.refresh_every - 1:
@@ -485,6 +493,7 @@ class MPCController:
             c.warm_plans += 1
             self._warm_run += 1
         self._force_cold = False
+        self._refresh_requested = False
         skip = 0 if cold else self.cache_skip
         job = _Job(plan_id=self._next_id, origin=self._tick, due=self._tick + self.replan_margin, cold=cold,
                    command=cmd)

@@ -153,6 +153,13 @@ class CompositeReward:
     def weights(self) -> dict[str, float]:
         return {n: w for n, w, _ in self._entries}
 
+    def set_weights(self, weights: Mapping[str, float]) -> None:
+        """Change the weights of named terms (e.g. a weight schedule during an episode)."""
+        unknown = sorted(set(weights) - set(self.names))
+        if unknown:
+            raise DmpcError(f"rewards.{unknown[0]}: no such term; valid: {', '.join(self.names)}")
+        self._entries = [(n, float(weights.get(n, w)), fn) for n, w, fn in self._entries]
+
     def __len__(self) -> int:
         return len(self._entries)
 
