@@ -24,7 +24,9 @@ normalizer's mean state. When the layout has a ``command`` field its columns are
 the ``--commands`` sequence, one entry per ``--switch-every`` ticks.
 
 Latency is the wall time of one ``sampler.plan`` call as the controller records it (CUDA is
-synchronized); the first ``--skip-plans`` plans (warm-up) are left out. ``--mode lockstep`` (the
+synchronized); the first ``--skip-plans`` plans (warm-up) are left out. ``warm p50 / p99`` are the
+steady state (the warm-started plans only, as the paper reports it, leaving out the cold plans of
+resets and command changes); ``p50 / p99`` are over all plans. ``--mode lockstep`` (the
 default) computes each plan synchronously; ``--mode realtime`` runs the loop at ``--rate`` Hz with
 the planner on its own thread and also reports deadline misses. ``max Hz`` is the control rate at
 which the p99 plan still fits in the D-tick margin (1000 D / p99); it is '-' for D = 0, where the
@@ -240,6 +242,7 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str,
         "steps": float(steps.mean()), "p50": float(np.percentile(lat, 50)), "p99": p99, "mean": float(lat.mean()),
         "cold_p50": float(np.percentile(lat[cold], 50)) if cold.any() else math.nan,
         "warm_p50": float(np.percentile(lat[~cold], 50)) if (~cold).any() else math.nan,
+        "warm_p99": float(np.percentile(lat[~cold], 99)) if (~cold).any() else math.nan,
         "max_hz": 1000.0 * cfg.replan_margin / p99 if cfg.replan_margin > 0 else math.nan,
         "misses": st["deadline_misses"], "stale": st["stale_ticks"], "non_finite": st["non_finite_plans"],
     }
@@ -294,13 +297,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     head = (f"{'cfg':<4}{'setting':<30}{'plans':>6}{'cold':>6}{'steps':>7}{'p50 ms':>9}{'p99 ms':>9}{'mean':>8}"
-            f"{'cold p50':>10}{'warm p50':>10}{'max Hz':>8}")
+            f"{'cold p50':>10}{'warm p50':>10}{'warm p99':>10}{'max Hz':>8}")
     if args.mode == "realtime":
         head += f"{'misses':>8}{'stale':>7}"
     print(head)
     for r in rows:
         line = (f"{r['config']:<4}{r['what']:<30}{r['plans']:>6}{r['cold']:>6}{r['steps']:>7.1f}{fmt(r['p50']):>9}"
                 f"{fmt(r['p99']):>9}{fmt(r['mean']):>8}{fmt(r['cold_p50']):>10}{fmt(r['warm_p50']):>10}"
+                f"{fmt(r['warm_p99']):>10}"
                 f"{fmt(r['max_hz'], '.0f'):>8}")
         if args.mode == "realtime":
             line += f"{r['misses']:>8}{r['stale']:>7}"

@@ -12,13 +12,15 @@ name: foot_lift_rough
 description: walk at 0.5 m/s on rough terrain lifting the feet higher (neural foot-clearance reward)
 env:
   terrain: rough
-# Stronger guidance than the default (see tasks/height_transition.yaml): with weight 50 and
-# guidance_scale 10 the planned clearance rose from ~0.041 m to ~0.048 m (measured on 8 states).
+# Stronger guidance than the default (see tasks/height_transition.yaml). Measured on the shipped prior,
+# 8 envs x 10 s on the rough patch (`python benchmarks/bench_foot_clearance.py --episodes 8`): executed
+# swing clearance 0.0435 m walking, 0.0491 m with weight 10 (100% without a fall, E_v 28.5% vs 27.5%);
+# weight 15: 0.0495 m but 1 fall in 8; weight 25: 0.0534 m, 3 falls in 8.
 planner:
   guidance_scale: 10.0
 rewards:
   foot_lift:
     term: neural_reward
-    weight: 50.0
+    weight: 10.0
     params:
       checkpoint: foot_clearance
