@@ -30,7 +30,7 @@ rewards:
       checkpoint: base_height
       target: 0.18
 run:
-  seconds: 10.0
+  seconds: 16.0
   weight_schedule:
     height_nominal: [[4.0, 0.0]]
     height: [[4.0, 200.0]]
