@@ -7,7 +7,8 @@
 
 Suites:
   targets     walk; energy vs the no-planning baseline; joint position N and P (rear-calf means)
-  ablation    joint_position_neg with 1 / 10 / 100 candidates x guidance off/on x constraints off/on
+  ablation    joint_position_neg and energy with 1 / 10 / 100 candidates x guidance off/on x
+              constraints off/on
   deployment  the forward / turn / backward schedule under configs A, D, E, DDIM-3, E with the old
               repeated-row warm start, and m=3
   finetune    Table II: the shipped prior vs --finetuned at 0.5 / 0.7 / 1.0 m/s forward, under the robot's
@@ -46,13 +47,15 @@ def suite(name: str, finetuned: str | None = None) -> list[tuple[str, str, list[
         ]
     if name == "ablation":
         cases = []
-        for n in (1, 10, 100):
-            for guidance in (False, True):
-                for projection in (False, True):
-                    label = f"N={n} guidance={'on' if guidance else 'off'} constraints={'on' if projection else 'off'}"
-                    cases.append((label, "tasks/joint_position_neg.yaml",
-                                  [f"planner.n_candidates={n}", f"planner.guidance={str(guidance).lower()}",
-                                   f"planner.projection={str(projection).lower()}"]))
+        for task in ("joint_position_neg", "energy"):
+            for n in (1, 10, 100):
+                for guidance in (False, True):
+                    for projection in (False, True):
+                        label = (f"{task} N={n} guidance={'on' if guidance else 'off'} "
+                                 f"constraints={'on' if projection else 'off'}")
+                        cases.append((label, f"tasks/{task}.yaml",
+                                      [f"planner.n_candidates={n}", f"planner.guidance={str(guidance).lower()}",
+                                       f"planner.projection={str(projection).lower()}"]))
         return cases
     if name == "deployment":
         return [(f"config {c}", "tasks/walk.yaml", [f"planner=config_{c}", SCHEDULE]) for c in ("A", "D", "E")] + [

@@ -27,14 +27,15 @@ DEFAULT_CHECKPOINTS = {"go2": ASSETS / "go2_walk"}
 
 def checkpoint_path(task: Task) -> Path:
     """Where the task's checkpoint is: as written (absolute, or relative to the task file, then the
-    working directory), or the robot's shipped checkpoint when the task names none."""
+    working directory, then a checkpoint shipped in ``dmpc/assets/``, e.g. ``go2_walk_small``), or the
+    robot's shipped checkpoint when the task names none."""
     ref = task.spec.checkpoint
     if ref is None:
         if task.spec.robot not in DEFAULT_CHECKPOINTS:
             raise DmpcError(f"checkpoint: robot '{task.spec.robot}' ships no checkpoint; set checkpoint: PATH")
         return DEFAULT_CHECKPOINTS[task.spec.robot]
     p = Path(ref).expanduser()
-    candidates = [p] if p.is_absolute() else [task.base_dir / p, Path.cwd() / p]
+    candidates = [p] if p.is_absolute() else [task.base_dir / p, Path.cwd() / p, ASSETS / p]
     for c in candidates:
         files = checkpoint_paths(c)
         if files.meta.is_file() or files.weights.is_file():

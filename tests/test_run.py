@@ -114,3 +114,15 @@ def test_shipped_checkpoint_runs_the_walk_task(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 1 and summary["falls"] == 0
+
+
+def test_a_shipped_checkpoint_is_found_by_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`checkpoint=go2_walk_small` (the real-time prior) resolves to dmpc/assets/ from any directory."""
+    from dmpc.planner import ASSETS, checkpoint_path, load_task_checkpoint
+    from dmpc.task import load_task
+
+    monkeypatch.chdir(tmp_path)
+    task = load_task(REPO / "tasks/walk.yaml", ["checkpoint=go2_walk_small"])
+    assert checkpoint_path(task) == ASSETS / "go2_walk_small"
+    loaded = load_task_checkpoint(task, "cpu")
+    assert loaded.horizon == 11 and sum(p.numel() for p in loaded.wrapper.model.parameters()) < 200_000
