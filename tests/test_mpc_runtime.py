@@ -599,5 +599,5 @@ def test_latency_benchmark_runs(capsys: pytest.CaptureFixture[str], repo: object
     assert set(rows) == {"A", "C", "E"}
     # plans: A every 11 ticks (reset + 3), E every 8 ticks (reset + 4), cold at reset and after the goal
     # jump at tick 20 (so (2 x 10 + 3 x 3) / 5 = 5.8 steps a plan)
-    plans_cold_steps = {c: r[-9:-6] for c, r in rows.items()}  # the 9 numeric columns end each row
+    plans_cold_steps = {c: r[-10:-7] for c, r in rows.items()}  # the 10 numeric columns end each row
     assert plans_cold_steps == {"A": ["4", "4", "10.0"], "C": ["4", "4", "3.0"], "E": ["5", "2", "5.8"]}
