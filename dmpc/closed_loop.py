@@ -13,8 +13,9 @@ Measures (over the recorded steps of all episodes):
 - energy per meter: sum_t mech_power dt / horizontal distance travelled;
 - each reward term's mean on the planned (best) trajectories and on executed windows;
 - constraint violation (max) of the planned trajectories and of the executed windows;
-- plan latency p50 / p99; the control rate the planner sustains in real time at its p99 latency
-  (see :func:`sustained_rate`), and the wall-clock rate of the simulated loop.
+- plan latency p50 / p99 (all plans, and the warm-started ones: the steady state); the control
+  rate the planner sustains in real time at its p99 latency (see :func:`sustained_rate`), and the
+  wall-clock rate of the simulated loop.
 """
 
 from __future__ import annotations
@@ -56,6 +57,8 @@ class EpisodeSummary:
     violation_executed_max: float
     plan_latency_ms_p50: float
     plan_latency_ms_p99: float
+    plan_latency_warm_ms_p50: float | None  # the steady state: warm-started plans only (None: none)
+    plan_latency_warm_ms_p99: float | None
     control_rate_hz_loop: float
     control_rate_hz_planner: float
     plans: int
@@ -201,6 +204,8 @@ def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Ca
     latencies = [x for s in stats_all for x in s.get("latency_ms", [])]
     p50 = float(np.percentile(latencies, 50)) if latencies else 0.0
     p99 = float(np.percentile(latencies, 99)) if latencies else 0.0
+    warm = [x for s in stats_all for x, cold in zip(s.get("latency_ms", []), s.get("latency_cold", []), strict=True)
+            if not cold]
     planner_rate = sustained_rate(H, spec.planner.replan_margin, dt, p99 / 1000.0)
     summary = EpisodeSummary(
         task=spec.name, episodes=episodes_done, seconds=run.seconds,
@@ -213,6 +218,8 @@ def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Ca
         violation_planned_max=float(max(viol_planned, default=0.0)),
         violation_executed_max=float(max(viol_exec, default=0.0)),
         plan_latency_ms_p50=p50, plan_latency_ms_p99=p99,
+        plan_latency_warm_ms_p50=float(np.percentile(warm, 50)) if warm else None,
+        plan_latency_warm_ms_p99=float(np.percentile(warm, 99)) if warm else None,
         control_rate_hz_loop=ticks / loop_time if loop_time > 0 else 0.0,
         control_rate_hz_planner=planner_rate,
         plans=sum(int(s.get("plans", 0)) for s in stats_all),

@@ -50,6 +50,7 @@ def test_run_writes_summary_and_steps(tiny_go2_checkpoint: Path, tmp_path: Path)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 2 and 0.0 <= summary["stability"] <= 1.0
     assert summary["plans"] >= 2 and summary["plan_latency_ms_p50"] > 0
+    assert summary["cold_plans"] < summary["plans"] and summary["plan_latency_warm_ms_p50"] > 0  # m=7 warm starts
     # the rear-calf box is projected exactly on every planned trajectory
     assert summary["violation_planned_max"] <= 1e-4
     assert set(summary["reward_terms_planned"]) == {"tracking", "rear_calf"}

@@ -137,6 +137,9 @@ def print_summary(summary: Any, out: Path) -> None:
     table.add_row("constraint violation max (planned / executed)",
                   f"{s.violation_planned_max:.2e} / {s.violation_executed_max:.2e}")
     table.add_row("plan latency p50 / p99 (ms)", f"{s.plan_latency_ms_p50:.1f} / {s.plan_latency_ms_p99:.1f}")
+    if s.plan_latency_warm_ms_p50 is not None and s.plan_latency_warm_ms_p99 is not None:
+        table.add_row("  warm-started plans only (ms)",
+                      f"{s.plan_latency_warm_ms_p50:.1f} / {s.plan_latency_warm_ms_p99:.1f}")
     table.add_row("control rate sustained at p99 (Hz)", f"{s.control_rate_hz_planner:.1f}")
     table.add_row("plans (cold) / non-finite", f"{s.plans} ({s.cold_plans}) / {s.nonfinite_plans}")
     table.add_row("results", str(out))
