@@ -111,15 +111,18 @@ def main() -> None:
     p.add_argument("--checkpoint", default=None, help="override every task's checkpoint")
     p.add_argument("--only", default=None, help="run only cases whose label contains this")
     p.add_argument("--finetuned", default=None, help="the finetuned checkpoint folder (--suite finetune)")
+    p.add_argument("--override", nargs="*", default=[], help="extra task overrides for every case, key=value")
+    p.add_argument("--name", default=None, help="results folder name under runs/bench (default: the suite)")
     args = p.parse_args()
-    root = Path("runs/bench") / args.suite
+    root = Path("runs/bench") / (args.name or args.suite)
     lines = ["| case | stability | E_v | energy J/m | rear calf mean | violation planned | violation executed "
              "| plan p50 / p99 ms | extra |", "|---|---|---|---|---|---|---|---|---|"]
     for label, task_file, overrides in suite(args.suite, args.finetuned):
         if args.only and args.only not in label:
             continue
         seconds = 9.0 if args.suite == "deployment" else args.seconds
-        ov = [*overrides, f"run.episodes={args.episodes}", f"run.seconds={seconds}", f"run.num_envs={args.num_envs}"]
+        ov = [*overrides, *args.override, f"run.episodes={args.episodes}", f"run.seconds={seconds}",
+              f"run.num_envs={args.num_envs}"]
         if args.checkpoint:
             ov.append(f"checkpoint={args.checkpoint}")
         task = load_task(task_file, ov)
