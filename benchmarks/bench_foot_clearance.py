@@ -12,13 +12,14 @@ clearance, and the reward model's own estimate on the chosen plans.
 from __future__ import annotations
 
 import argparse
+import tempfile
+from pathlib import Path
+from typing import Any
 
 import numpy as np
-import torch
 
 from dmpc import robots
-from dmpc.closed_loop import _state_from
-from dmpc.mpc.runtime import MPCController
+from dmpc.closed_loop import run_episodes
 from dmpc.planner import build_planner, load_task_checkpoint
 from dmpc.reward_models import foot_clearance
 from dmpc.task import load_task
@@ -27,46 +28,24 @@ TASKS = [("walk (rough)", "tasks/walk.yaml", ["+env.terrain=rough"]), ("foot lif
 
 
 def run(task_file: str, overrides: list[str], episodes: int, seconds: float) -> dict[str, float]:
-    task = load_task(task_file, overrides)
-    loaded = load_task_checkpoint(task, task.spec.planner.device)
-    planner = build_planner(task, loaded)
-    envs = [robots.make(task.spec.robot, task.spec.env) for _ in range(episodes)]
-    states, alive = [], np.ones(episodes, dtype=bool)
-    for i, env in enumerate(envs):
-        _, info = env.reset(seed=task.spec.seed * 10_007 + i)
-        states.append(_state_from(None, info))  # type: ignore[arg-type]
-    ctrl = MPCController.from_spec(planner.sampler, planner.layout, task.spec.planner, seed=task.spec.seed)
-    ctrl.reset(torch.as_tensor(np.stack(states), dtype=torch.float32, device=planner.device))
-    clear, vel_err, model_est = [], [], []
-    falls = 0
-    steps = int(round(seconds / planner.dt))
-    for step in range(steps):
-        action = ctrl.act(torch.as_tensor(np.stack(states), dtype=torch.float32, device=planner.device))
-        terms = getattr(ctrl.last_result, "reward_terms", {}) or {}
-        if "foot_lift" in terms:
-            model_est.append(float(terms["foot_lift"].mean()))
-        act = action.detach().cpu().numpy().astype(np.float64)
-        for i, env in enumerate(envs):
-            if not alive[i]:
-                continue
-            _, _, terminated, truncated, info = env.step(act[i])
-            states[i] = _state_from(None, info)  # type: ignore[arg-type]
-            if step * planner.dt >= 1.0:  # leave out the stand-up from the spawn pose
-                z = np.asarray(info["foot_pos"])[None, None, :, 2]
-                contact = np.asarray(info["foot_contact"], dtype=bool)[None, None]
-                if not contact.all():
-                    clear.append(float(foot_clearance(z, contact)[0]))
-                c, v = np.asarray(info["command"]), np.asarray(info["base_lin_vel"])
-                vel_err.append(float(np.linalg.norm(v[:2] - c[:2]) / max(np.linalg.norm(c[:2]), 1e-6)))
-            if terminated:
-                falls += 1
-            if terminated or truncated:
-                alive[i] = False
-        if not alive.any():
-            break
-    ctrl.close()
-    return {"stability": 1.0 - falls / episodes, "E_v": float(np.mean(vel_err)), "clearance": float(np.mean(clear)),
-            "model": float(np.mean(model_est)) if model_est else float("nan")}
+    ov = [*overrides, f"run.episodes={episodes}", f"run.num_envs={episodes}", f"run.seconds={seconds}"]
+    task = load_task(task_file, ov)
+    planner = build_planner(task, load_task_checkpoint(task, task.spec.planner.device))
+    clear: list[float] = []
+
+    def measure(episode: int, step: int, info: dict[str, Any]) -> None:
+        if step * planner.dt < 1.0:  # leave out the stand-up from the spawn pose
+            return
+        contact = np.asarray(info["foot_contact"], dtype=bool)[None, None]
+        if not contact.all():
+            clear.append(float(foot_clearance(np.asarray(info["foot_pos"])[None, None, :, 2], contact)[0]))
+
+    with tempfile.TemporaryDirectory() as out:
+        summary = run_episodes(task, planner, Path(out), env_factory=lambda cfg: robots.make(task.spec.robot, cfg),
+                               overrides=ov, on_step=measure)
+    lift = summary.reward_terms_planned.get("foot_lift", float("nan"))
+    return {"stability": summary.stability, "E_v": summary.velocity_error or float("nan"),
+            "clearance": float(np.mean(clear)), "model": lift}
 
 
 def main() -> None:

@@ -90,8 +90,13 @@ class _Recorder:
 
 def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Callable[[dict[str, Any]], Any],
                  overrides: list[str] | None = None,
-                 on_tick: Callable[[dict[str, Any]], None] | None = None) -> EpisodeSummary:
-    """Run ``task.spec.run.episodes`` closed-loop episodes and write steps.csv + summary.json in ``out_dir``."""
+                 on_tick: Callable[[dict[str, Any]], None] | None = None,
+                 on_step: Callable[[int, int, dict[str, Any]], None] | None = None) -> EpisodeSummary:
+    """Run ``task.spec.run.episodes`` closed-loop episodes and write steps.csv + summary.json in ``out_dir``.
+
+    ``on_tick(view)`` is called once per control tick (the live view); ``on_step(episode, step, info)``
+    after every env step with the env's info dict (for measurements the summary does not make).
+    """
     spec, run = task.spec, task.spec.run
     out_dir.mkdir(parents=True, exist_ok=True)
     layout, dt, H = planner.layout, planner.dt, planner.horizon
@@ -158,6 +163,8 @@ def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Ca
                         continue
                     rec.rows[i].append(np.concatenate([states[i], act_np[i]]))
                     obs, _, terminated, truncated, info = env.step(act_np[i])
+                    if on_step is not None:
+                        on_step(ep_index + i, step, info)
                     states[i] = _state_from(obs, info)
                     v, c = np.asarray(info["base_lin_vel"]), np.asarray(info["command"])
                     cmd_norm = float(np.linalg.norm(c[:2]))

@@ -14,7 +14,7 @@ env:
   terrain: rough
 # Stronger guidance than the default (see tasks/height_transition.yaml). Measured on the shipped prior,
 # 8 envs x 10 s on the rough patch (`python benchmarks/bench_foot_clearance.py --episodes 8`): executed
-# swing clearance 0.0435 m walking, 0.0491 m with weight 10 (100% without a fall, E_v 28.5% vs 27.5%);
+# swing clearance 0.0435 m walking, 0.0491 m with weight 10 (100% without a fall, E_v 32.1% vs 30.9%);
 # weight 15: 0.0495 m but 1 fall in 8; weight 25: 0.0534 m, 3 falls in 8.
 planner:
   guidance_scale: 10.0
