@@ -117,13 +117,15 @@ def test_shipped_checkpoint_runs_the_walk_task(tmp_path: Path) -> None:
     assert summary["episodes"] == 1 and summary["falls"] == 0
 
 
-def test_a_shipped_checkpoint_is_found_by_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """`checkpoint=go2_walk_small` (the real-time prior) resolves to dmpc/assets/ from any directory."""
+@pytest.mark.parametrize(("name", "max_params"), [("go2_walk_small", 200_000), ("go2_walk_finetuned", 500_000)])
+def test_a_shipped_checkpoint_is_found_by_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str,
+                                               max_params: int) -> None:
+    """`checkpoint=go2_walk_small` (the real-time prior) or `go2_walk_finetuned` resolve to dmpc/assets/."""
     from dmpc.planner import ASSETS, checkpoint_path, load_task_checkpoint
     from dmpc.task import load_task
 
     monkeypatch.chdir(tmp_path)
-    task = load_task(REPO / "tasks/walk.yaml", ["checkpoint=go2_walk_small"])
-    assert checkpoint_path(task) == ASSETS / "go2_walk_small"
+    task = load_task(REPO / "tasks/walk.yaml", [f"checkpoint={name}"])
+    assert checkpoint_path(task) == ASSETS / name
     loaded = load_task_checkpoint(task, "cpu")
-    assert loaded.horizon == 11 and sum(p.numel() for p in loaded.wrapper.model.parameters()) < 200_000
+    assert loaded.horizon == 11 and sum(p.numel() for p in loaded.wrapper.model.parameters()) < max_params
