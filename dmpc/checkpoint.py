@@ -323,10 +323,12 @@ def read_state_file(path: Path, fmt: str, version: int, what: str) -> tuple[dict
     return tensors, doc
 
 
-def read_weights(paths: CheckpointPaths, expected_sha256: str | None) -> dict[str, torch.Tensor]:
-    """The safetensors file's tensors (on CPU), checked against the recorded sha256."""
+def read_weights(paths: CheckpointPaths, expected_sha256: str | None, fmt: str = FORMAT,
+                 what: str = "checkpoint") -> dict[str, torch.Tensor]:
+    """The safetensors file's tensors (on CPU), checked against the recorded sha256 and the header's
+    ``format`` (``fmt``; ``what`` names the kind of file in errors)."""
     if not paths.weights.is_file():
-        raise DmpcError(f"checkpoint file not found: {paths.weights}")
+        raise DmpcError(f"{what} file not found: {paths.weights}")
     blob = paths.weights.read_bytes()
     if expected_sha256 is not None and hashlib.sha256(blob).hexdigest() != expected_sha256:
         raise DmpcError(f"{paths.weights}: contents do not match the sha256 in {paths.meta.name} "
@@ -336,8 +338,8 @@ def read_weights(paths: CheckpointPaths, expected_sha256: str | None) -> dict[st
         header = safetensors_metadata(blob)
     except (SafetensorError, ValueError, RuntimeError) as exc:
         raise DmpcError(f"{paths.weights}: not a readable safetensors file ({exc})") from None
-    if header.get("format") != FORMAT:
-        raise DmpcError(f"{paths.weights}: not a dmpc checkpoint's weights (no format '{FORMAT}' in the header)")
+    if header.get("format") != fmt:
+        raise DmpcError(f"{paths.weights}: not a dmpc {what}'s weights (no format '{fmt}' in the header)")
     return tensors
 
 

@@ -65,8 +65,6 @@ import numpy as np
 import pydantic
 import torch
 from pydantic import BaseModel, ConfigDict, Field
-from safetensors import SafetensorError
-from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from torch import nn
 
@@ -78,8 +76,8 @@ from dmpc.checkpoint import (
     json_sha256,
     read_format_json,
     read_metadata,
+    read_weights,
     resolve_device,
-    safetensors_metadata,
     state_tensors,
     strip_prefix,
     utc_now,
@@ -380,18 +378,7 @@ def load_reward_model(path: str | Path, device: str | torch.device = "cpu") -> L
         raise DmpcError(f"{where}: the network ({length} x {dim}) does not fit horizon {horizon} + 1 "
                         f"and layout width {layout.dim}")
     scheduler = scheduler_from_config(sched_cfg)
-    if not paths.weights.is_file():
-        raise DmpcError(f"reward model file not found: {paths.weights}")
-    blob = paths.weights.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != sha:
-        raise DmpcError(f"{paths.weights}: contents do not match the sha256 in {paths.meta.name}")
-    try:
-        tensors = st_load(blob)
-        header = safetensors_metadata(blob)
-    except (SafetensorError, ValueError, RuntimeError) as exc:
-        raise DmpcError(f"{paths.weights}: not a readable safetensors file ({exc})") from None
-    if header.get("format") != FORMAT:
-        raise DmpcError(f"{paths.weights}: not a dmpc reward model's weights")
+    tensors = read_weights(paths, sha, FORMAT, "reward model")
     try:
         net = RewardNet(length, dim, **kwargs)
         net.load_state_dict(strip_prefix(tensors, "model"), strict=True)
