@@ -11,8 +11,8 @@ Suites:
               constraints off/on
   deployment  the forward / turn / backward schedule under configs A, D, E, DDIM-3, E with the old
               repeated-row warm start, and m=3
-  finetune    Table II: the shipped prior vs --finetuned at 0.5 / 0.7 / 1.0 m/s forward, under the robot's
-              domain randomization (the paper's ranges) at evaluation
+  finetune    Table II: the pretrained prior (--pretrained, default go2_walk) vs --finetuned at
+              0.5 / 0.7 / 1.0 m/s forward, under the robot's domain randomization (the paper's ranges)
 Results land in runs/bench/<suite>/<case>/ (summary.json, steps.csv); the table is printed and
 written to runs/bench/<suite>/table.md.
 """
@@ -34,7 +34,8 @@ REAR_CALVES = ("RR_calf", "RL_calf")
 SCHEDULE = "env.command.mode=schedule"
 
 
-def suite(name: str, finetuned: str | None = None) -> list[tuple[str, str, list[str]]]:
+def suite(name: str, finetuned: str | None = None,
+          pretrained: str = "go2_walk") -> list[tuple[str, str, list[str]]]:
     if name == "targets":
         return [
             ("walk", "tasks/walk.yaml", []),
@@ -69,7 +70,7 @@ def suite(name: str, finetuned: str | None = None) -> list[tuple[str, str, list[
         cases = []
         for v in (0.5, 0.7, 1.0):
             dr = ["+env.randomization.enabled=true", f"env.command.value=[{v},0.0,0.0]"]
-            cases.append((f"{v} m/s pretrained", "tasks/walk.yaml", dr))
+            cases.append((f"{v} m/s pretrained", "tasks/walk.yaml", [*dr, f"checkpoint={pretrained}"]))
             cases.append((f"{v} m/s finetuned", "tasks/walk.yaml", [*dr, f"checkpoint={finetuned}"]))
         return cases
     raise SystemExit(f"unknown suite {name!r}; valid: targets, ablation, deployment, finetune")
@@ -111,13 +112,15 @@ def main() -> None:
     p.add_argument("--checkpoint", default=None, help="override every task's checkpoint")
     p.add_argument("--only", default=None, help="run only cases whose label contains this")
     p.add_argument("--finetuned", default=None, help="the finetuned checkpoint folder (--suite finetune)")
+    p.add_argument("--pretrained", default="go2_walk",
+                   help="the pretrained checkpoint (--suite finetune; default the shipped go2_walk)")
     p.add_argument("--override", nargs="*", default=[], help="extra task overrides for every case, key=value")
     p.add_argument("--name", default=None, help="results folder name under runs/bench (default: the suite)")
     args = p.parse_args()
     root = Path("runs/bench") / (args.name or args.suite)
     lines = ["| case | stability | E_v | energy J/m | rear calf mean | violation planned | violation executed "
              "| plan p50 / p99 ms | extra |", "|---|---|---|---|---|---|---|---|---|"]
-    for label, task_file, overrides in suite(args.suite, args.finetuned):
+    for label, task_file, overrides in suite(args.suite, args.finetuned, args.pretrained):
         if args.only and args.only not in label:
             continue
         seconds = 9.0 if args.suite == "deployment" else args.seconds

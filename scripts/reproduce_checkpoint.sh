@@ -5,6 +5,9 @@
 #                                                #   (~3 min collection, ~33 min training on 2 CPU cores)
 #   bash scripts/reproduce_checkpoint.sh small   # dmpc/assets/go2_walk_small: width 64, 8,000 steps
 #                                                #   (the real-time prior; ~16 min training on 2 shared cores)
+#   bash scripts/reproduce_checkpoint.sh finetuned   # dmpc/assets/go2_walk_finetuned: the shipped go2_walk
+#                                                #   finetuned under domain randomization (~20 s collection,
+#                                                #   ~7 min finetuning on 2 cores)
 # Pass STEPS=... to train longer. A killed run continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,8 +15,24 @@ VARIANT=${1:-default}
 case "$VARIANT" in
   default) NAME=go2_walk; WIDTH=128; STEPS=${STEPS:-12000}; VAL_EVERY=3000 ;;
   small) NAME=go2_walk_small; WIDTH=64; STEPS=${STEPS:-8000}; VAL_EVERY=4000 ;;
-  *) echo "usage: $0 [default|small]" >&2; exit 2 ;;
+  finetuned) NAME=go2_walk_finetuned ;;
+  *) echo "usage: $0 [default|small|finetuned]" >&2; exit 2 ;;
 esac
+if [ "$VARIANT" = finetuned ]; then
+  # randomized demonstrations for the replay mix, then reward-weighted finetuning of go2_walk
+  dmpc collect --out data/go2_dr.h5 --episodes 160 --seconds 10 --workers 2 --seed 7 --vx 0.3,1.0 \
+    --vy 0,0 --yaw 0,0 --randomize 1.0 --schedule-fraction 0 --stand-fraction 0 --push-fraction 0 --resume
+  RESUME=""
+  [ -f "runs/finetune/$NAME/finetune_state.safetensors" ] && RESUME="--resume"
+  dmpc finetune --checkpoint dmpc/assets/go2_walk --task tasks/walk.yaml --out "runs/finetune/$NAME" \
+    --iterations 20 --envs 32 --rollout-seconds 5 --dataset data/go2_dr.h5 --mix-ratio 0.5 \
+    --max-normalized 20 --steps-per-iteration 100 --temperature 1.0 --top-k 32 --lr 1e-4 \
+    --fall-penalty 2.0 --fall-window 100 --no-progress $RESUME \
+    env.command.mode=random '+env.command.vx=[0.3,1.1]' '+env.command.vy=[0.0,0.0]' '+env.command.yaw=[0.0,0.0]'
+  mkdir -p "dmpc/assets/$NAME"
+  cp "runs/finetune/$NAME/checkpoint.json" "runs/finetune/$NAME/checkpoint.safetensors" "dmpc/assets/$NAME/"
+  exit 0
+fi
 RESUME=""
 [ -f "runs/train/$NAME/train_state.safetensors" ] && RESUME="--resume"   # continue a killed run
 dmpc collect --out data/go2.h5 --episodes 240 --seconds 20 --workers 2 --seed 0 --resume
