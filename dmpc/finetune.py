@@ -127,7 +127,9 @@ class FinetuneConfig(BaseModel):
                                                                   "checkpoint use it); None: no EMA")
     buffer_size: int = Field(20_000, ge=1, description="replay buffer capacity in windows (oldest dropped)")
     window_stride: int = Field(1, ge=1, description="stride between the windows cut from a rollout")
-    dataset: str | None = Field(None, description="pretraining dataset (HDF5) mixed into the minibatches")
+    dataset: str | list[str] | None = Field(None, description="pretraining dataset (HDF5) mixed into the "
+                                                           "minibatches; a JSON list of several shares the "
+                                                           "dataset part of each minibatch evenly")
     mix_ratio: float = Field(0.0, ge=0, le=1, description="fraction of each minibatch drawn from dataset")
     condition_first_state: bool = Field(True, description="train with the first step's state clean, as the "
                                                           "sampler imposes s0")
@@ -175,6 +177,8 @@ class FinetuneConfig(BaseModel):
         if self.top_k > self.batch_size:
             raise ValueError(f"top_k: {self.top_k} exceeds batch_size {self.batch_size} (the top-K filter keeps "
                              f"K windows of each minibatch)")
+        if isinstance(self.dataset, list) and not self.dataset:
+            raise ValueError("dataset: an empty list; give one path or several")
         if self.mix_ratio > 0 and self.dataset is None:
             raise ValueError(f"mix_ratio: {self.mix_ratio} needs a dataset to mix in")
         if self.from_scratch:
@@ -191,6 +195,13 @@ class FinetuneConfig(BaseModel):
             if bad:
                 raise ValueError(f"model_kwargs: model '{self.model}' has no argument(s) {', '.join(sorted(bad))}")
         return self
+
+    @property
+    def datasets(self) -> list[str]:
+        """The dataset paths (none, one or several)."""
+        if self.dataset is None:
+            return []
+        return [self.dataset] if isinstance(self.dataset, str) else list(self.dataset)
 
     def fingerprint(self) -> dict[str, Any]:
         """The fields that determine what an iteration does (everything but RESUME_FREE_FIELDS)."""
@@ -514,9 +525,7 @@ class _Finetune:
                                      weight_decay=cfg.weight_decay)
         self.cond_idx = self.layout.indices("state") if cfg.condition_first_state else None
         self.buffer = ReplayBuffer(self.H + 1, cfg.window_stride, cfg.buffer_size, self.layout.dim)
-        self.data: WindowSet | None = None
-        if cfg.dataset is not None:
-            self.data = dataset_windows(cfg.dataset, self.H + 1, self.layout, self.returns_spec)
+        self.data = [dataset_windows(p, self.H + 1, self.layout, self.returns_spec) for p in cfg.datasets]
         self.iteration = 0
         self.history: list[dict[str, Any]] = []
         self.env_steps_total = 0
@@ -646,12 +655,15 @@ class _Finetune:
         from dmpc.train import ema_update
 
         cfg, dev = self.cfg, self.device
-        n_ds = int(round(cfg.mix_ratio * cfg.batch_size)) if self.data is not None else 0
+        n_ds = int(round(cfg.mix_ratio * cfg.batch_size)) if self.data else 0
         n_buf = cfg.batch_size - n_ds
         if windows.num_windows == 0:
-            if self.data is None:
+            if not self.data:
                 return None  # nothing to learn from yet (every rollout shorter than a window)
             n_ds, n_buf = cfg.batch_size, 0
+        # the dataset share of a minibatch, split evenly among the datasets (the first ones take the remainder)
+        n_each = [n_ds // len(self.data) + (i < n_ds % len(self.data)) for i in range(len(self.data))] if n_ds else \
+            [0] * len(self.data)
         gen = torch.Generator(device="cpu").manual_seed(_iteration_seed(cfg.seed, self.iteration, 3))
         noise_gen = torch.Generator(device=dev).manual_seed(_iteration_seed(cfg.seed, self.iteration, 4))
         params = [p for p in self.model.parameters() if p.requires_grad]
@@ -663,11 +675,11 @@ class _Finetune:
                 idx = torch.randint(0, windows.num_windows, (n_buf,), generator=gen)
                 parts.append(windows.gather(idx))
                 rets.append(windows.returns[idx])
-            if n_ds:
-                assert self.data is not None
-                idx = torch.randint(0, self.data.num_windows, (n_ds,), generator=gen)
-                parts.append(self.data.gather(idx))
-                rets.append(self.data.returns[idx])
+            for data, n in zip(self.data, n_each, strict=True):
+                if n:
+                    idx = torch.randint(0, data.num_windows, (n,), generator=gen)
+                    parts.append(data.gather(idx))
+                    rets.append(data.returns[idx])
             batch = torch.cat(parts).to(dev)
             w = reward_weights(torch.cat(rets), cfg.temperature, cfg.top_k).to(dev)
             loss = x0_loss(self.wrapper, self.scheduler, batch, w, noise_gen, cond_idx=self.cond_idx)
@@ -711,7 +723,7 @@ class _Finetune:
         last = self.history[-1] if self.history else {}
         meta = CheckpointMeta(layout=self.layout, horizon=self.H, dt=self.dt, step=self.iteration,
                               train_config=self.cfg.model_dump(mode="json"), train_config_sha256=self.cfg.sha256(),
-                              dataset_path=self.cfg.dataset, created_utc=self.created_utc,
+                              dataset_path=", ".join(self.cfg.datasets) or None, created_utc=self.created_utc,
                               extra={"finetune": {"iterations": self.iteration, "prior": self.prior_meta,
                                                   "env_steps_total": self.env_steps_total,
                                                   "last_return_mean": last.get("return_mean")}})

@@ -264,3 +264,38 @@ def test_out_of_range_windows_are_left_out() -> None:
     kept = windows_in_range(ws, norm, 20.0)
     assert kept.starts.tolist() == [0, 1, 4] and kept.returns.tolist() == [0.0, 1.0, 4.0]  # 2, 3 hold row 3
     assert windows_in_range(ws, norm, None) is ws and windows_in_range(ws, norm, 60.0).num_windows == 5
+
+
+def test_several_datasets_share_the_dataset_part_of_each_minibatch(prior: Path, tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """`dataset: [a, b]` with mix_ratio 0.5 and batch 16: 8 buffer windows, then 4 from a and 4 from b."""
+    from dmpc.robots.go2 import layout
+
+    dim, marks = layout().dim, {"a.h5": 1000.0, "b.h5": -1000.0}
+
+    def fake_windows(path: str, length: int, *_: Any) -> ft.WindowSet:
+        rows = torch.full((30, dim), marks[path])
+        return ft.WindowSet(rows, torch.arange(30 - length + 1), torch.zeros(30 - length + 1, dtype=torch.bool),
+                            torch.zeros(30 - length + 1), length)
+
+    seen: list[torch.Tensor] = []
+    real_loss = ft.x0_loss
+
+    def spy(wrapper: Any, scheduler: Any, batch: torch.Tensor, *args: Any, **kwargs: Any) -> torch.Tensor:
+        seen.append(batch[:, 0, 0].clone())
+        return real_loss(wrapper, scheduler, batch.clamp(-5, 5), *args, **kwargs)
+
+    monkeypatch.setattr(ft, "dataset_windows", fake_windows)
+    monkeypatch.setattr(ft, "x0_loss", spy)
+    cfg = _cfg(prior, tmp_path / "two", dataset=["a.h5", "b.h5"], mix_ratio=0.5)
+    assert cfg.datasets == ["a.h5", "b.h5"]
+    finetune(cfg)
+    assert len(seen) == cfg.steps_per_iteration
+    for first in seen:
+        assert first.shape == (16,)
+        assert int((first == 1000.0).sum()) == 4 and int((first == -1000.0).sum()) == 4
+        assert bool((first[:8].abs() < 1000.0).all())  # the buffer part comes first
+    meta = json.loads((tmp_path / "two" / "checkpoint.json").read_text())
+    assert meta["training"]["dataset"]["path"] == "a.h5, b.h5"
+    with pytest.raises(DmpcError, match="dataset: an empty list"):
+        _cfg(prior, tmp_path / "none", dataset=[], mix_ratio=0.5)
