@@ -7,7 +7,7 @@
 #                                                #   (the real-time prior; ~16 min training on 2 shared cores)
 #   bash scripts/reproduce_checkpoint.sh finetuned   # dmpc/assets/go2_walk_finetuned: the shipped go2_walk
 #                                                #   finetuned under domain randomization (~20 s collection,
-#                                                #   ~7 min finetuning on 2 cores)
+#                                                #   ~9 min finetuning on 2 shared cores; bit-identical weights)
 # Pass STEPS=... to train longer. A killed run continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
