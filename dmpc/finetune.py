@@ -662,8 +662,8 @@ class _Finetune:
                 return None  # nothing to learn from yet (every rollout shorter than a window)
             n_ds, n_buf = cfg.batch_size, 0
         # the dataset share of a minibatch, split evenly among the datasets (the first ones take the remainder)
-        n_each = [n_ds // len(self.data) + (i < n_ds % len(self.data)) for i in range(len(self.data))] if n_ds else \
-            [0] * len(self.data)
+        k = len(self.data)
+        n_each = [n_ds // k + (i < n_ds % k) for i in range(k)]
         gen = torch.Generator(device="cpu").manual_seed(_iteration_seed(cfg.seed, self.iteration, 3))
         noise_gen = torch.Generator(device=dev).manual_seed(_iteration_seed(cfg.seed, self.iteration, 4))
         params = [p for p in self.model.parameters() if p.requires_grad]
