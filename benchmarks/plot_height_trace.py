@@ -38,8 +38,8 @@ def main() -> None:
             ax.plot([t for t, _ in trace], [h for _, h in trace], color=color, lw=0.5, alpha=0.4)
         t_all = np.array([t for trace in episodes.values() for t, _ in trace])
         h_all = np.array([h for trace in episodes.values() for _, h in trace])
-        grid = np.unique(t_all)
-        mean = np.array([h_all[t_all == t].mean() for t in grid])
+        grid, at = np.unique(t_all, return_inverse=True)
+        mean = np.bincount(at, weights=h_all) / np.bincount(at)  # mean height over episodes at each time
         ax.plot(grid, mean, color=color, lw=2, label=f"{run.name} (mean of {len(episodes)})")
         edges = [1.0, 2.0, 4.0, 5.0, 6.0, 8.0, float(grid.max()) + 1e-6]
         cells = []
