@@ -10,6 +10,14 @@ class DmpcError(Exception):
     """A problem with the user's input (task, file, name, value); never a bug in dmpc."""
 
 
+class NonFiniteError(DmpcError):
+    """A NaN/inf where a finite value is required (a reward, a projection's input, a plan).
+
+    Raised inside planning, it makes that plan a failed plan: the controller keeps playing its
+    buffer and counts the failure instead of stopping (see :mod:`dmpc.mpc.runtime`).
+    """
+
+
 def did_you_mean(name: str, choices: Iterable[str]) -> str:
     """Return ' (did you mean 'x'?)' for the closest choice, or '' when nothing is close."""
     close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.6)

@@ -43,11 +43,11 @@ import torch
 from dmpc.constraints.base import ConstraintSet
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
-from dmpc.errors import DmpcError
+from dmpc.errors import DmpcError, NonFiniteError
 from dmpc.layout import Layout, Trajectory
 
 
-class NonFinitePlanError(DmpcError):
+class NonFinitePlanError(NonFiniteError):
     """The model, the reward or its gradient produced NaN/inf while planning; callers fall back."""
 
 
