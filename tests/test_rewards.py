@@ -492,3 +492,53 @@ def test_composite_from_specs() -> None:
         CompositeReward.from_specs(ctx(), {"p": {"term": "joint_postur_l2"}})
     with pytest.raises(DmpcError, match=r"rewards\.p\.wieght"):
         CompositeReward.from_specs(ctx(), {"p": {"term": "joint_posture_l2", "wieght": 1.0}})
+
+
+# -- roll/pitch rate -------------------------------------------------------------------------------
+def test_base_ang_vel_xy_l2_value_gradient_and_registration() -> None:
+    info = registry.get("reward", "base_ang_vel_xy_l2")
+    assert not info.is_class and info.doc.endswith("returns (B,).")
+    term = build("base_ang_vel_xy_l2")
+    w = torch.tensor([[[0.5, -1.0, 3.0], [0.0, 2.0, -3.0], [1.0, 0.0, 0.0], [0.0, 0.0, 9.0]]])  # (1, H, 3)
+    traj = make_traj(batch=1, base_ang_vel=w)
+    expected = -((0.25 + 1.0) + 4.0 + 1.0 + 0.0) / H  # the yaw rate (z) is not read
+    torch.testing.assert_close(term(traj), torch.tensor([expected]))
+    traj.data.requires_grad_(True)
+    term(traj).sum().backward()
+    g = traj.data.grad[..., LAYOUT.index("base_ang_vel")]
+    torch.testing.assert_close(g[..., :2], -2.0 * w[..., :2] / H)  # pushes roll/pitch rate to zero
+    assert float(g[..., 2].abs().max()) == 0.0 and float(traj.data.grad.abs().sum()) == float(g.abs().sum())
+    only_x = build("base_ang_vel_xy_l2", {"elements": ["x"]})
+    torch.testing.assert_close(only_x(Trajectory(traj.data.detach(), LAYOUT, DT)), torch.tensor([-(0.25 + 1.0) / H]))
+
+
+# -- terms that give guidance no gradient ----------------------------------------------------------
+def test_gradient_problems_name_each_term_without_a_gradient() -> None:
+    from dmpc.rewards.composite import gradient_problems
+
+    def fine(t: Trajectory) -> torch.Tensor:
+        return -t.get("q").pow(2).sum((1, 2))
+
+    def inactive(t: Trajectory) -> torch.Tensor:  # zero gradient here, but a gradient: fine
+        return -torch.relu(t.get("q") - 100.0).sum((1, 2))
+
+    broken = {
+        "detached": (lambda t: fine(Trajectory(t.data.detach(), t.layout, t.dt)), "cut off"),
+        "item": (lambda t: torch.full((t.batch,), t.get("q").mean().item()), "cut off"),
+        "argmax": (lambda t: t.get("q").flatten(1).argmax(1), "int64"),
+        "integer": (lambda t: t.get("q").round().to(torch.int32).sum((1, 2)), "not floats"),
+        "constant": (lambda t: torch.zeros(t.batch, requires_grad=True), "does not depend"),
+    }
+    reward = CompositeReward([("fine", 1.0, fine), ("inactive", 1.0, inactive)]
+                             + [(n, 1.0, fn) for n, (fn, _) in broken.items()])
+    problems = gradient_problems(reward, make_traj(batch=3))
+    assert set(problems) == set(broken)
+    for name, (_, needle) in broken.items():
+        assert needle in problems[name], (name, problems[name])
+    assert gradient_problems(CompositeReward([("fine", 1.0, fine)]), make_traj()) == {}
+
+    class TotalOnly:  # a reward without terms is checked through its total
+        def __call__(self, t: Trajectory) -> Any:
+            return type("R", (), {"total": t.get("q").sum((1, 2)).detach()})()
+
+    assert list(gradient_problems(TotalOnly(), make_traj())) == ["total"]

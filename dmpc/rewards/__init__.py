@@ -3,8 +3,9 @@
 Importing this package registers every built-in term with :mod:`dmpc.registry`.
 """
 
-from dmpc.rewards import balance, energy, field_target, posture, regularization, tracking
+from dmpc.rewards import balance, body_rate, energy, field_target, posture, regularization, tracking
 from dmpc.rewards.balance import Balance, GravityAlign, GravityTvL1
+from dmpc.rewards.body_rate import base_ang_vel_xy_l2
 from dmpc.rewards.composite import (
     CompositeReward,
     NonFiniteRewardError,
@@ -38,6 +39,8 @@ __all__ = [
     "RewardTermError",
     "VelocityTrackingExp",
     "balance",
+    "base_ang_vel_xy_l2",
+    "body_rate",
     "energy",
     "field_target",
     "posture",

@@ -192,3 +192,33 @@ class CompositeReward:
             if not bool(ok.all()):
                 rows = (~ok).nonzero().flatten().tolist()
                 raise NonFiniteRewardError(name, rows, batch)
+
+
+def gradient_problems(reward: Callable[[Trajectory], Any], traj: Trajectory) -> dict[str, str]:
+    """Reward terms that give guidance no gradient on ``traj``: name -> reason (empty when all are fine).
+
+    ``reward(traj)`` returns an object with ``total`` (B,) and optionally ``terms`` (name -> (B,)), as a
+    :class:`CompositeReward` does. ``traj.data`` is detached and made a leaf here. A term fails when its
+    value is not a floating tensor (an ``argmax`` or integer arithmetic), is cut off from the
+    trajectory (``.detach()``, ``.item()``, a NumPy round trip), or does not depend on it at all. A term
+    whose gradient is zero at this point but defined (a penalty that is inactive here) passes. A
+    reward without ``terms`` is checked through its total (reported as ``"total"``).
+    """
+    leaf = traj.data.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        out = reward(Trajectory(leaf, traj.layout, traj.dt, traj.k))
+        terms = dict(getattr(out, "terms", None) or {}) or {"total": getattr(out, "total", None)}
+        problems: dict[str, str] = {}
+        for name, value in terms.items():
+            if not isinstance(value, torch.Tensor):
+                problems[name] = f"returns {type(value).__name__}, not a tensor"
+            elif not (value.is_floating_point() or value.is_complex()):
+                dtype = str(value.dtype).replace("torch.", "")
+                problems[name] = f"returns {dtype} values, not floats (argmax, rounding?)"
+            elif not value.requires_grad:
+                problems[name] = "is cut off from the trajectory (.detach(), .item(), NumPy or a non-differentiable op)"
+            else:
+                (grad,) = torch.autograd.grad(value.sum(), leaf, retain_graph=True, allow_unused=True)
+                if grad is None:
+                    problems[name] = "does not depend on the trajectory"
+    return problems
