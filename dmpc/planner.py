@@ -97,6 +97,8 @@ def build_planner(task: Task, loaded: LoadedCheckpoint) -> Planner:
     sampler = DiffusionSampler(
         loaded.wrapper, make_scheduler(task, loaded), objective.reward, objective.constraints, loaded.layout,
         loaded.dt, n_candidates=p.n_candidates, guidance_scale=p.guidance_scale, guidance=p.guidance,
-        projection=p.projection, warm_tail=p.warm_tail)
+        projection=p.projection, warm_tail=p.warm_tail, guidance_mode=p.guidance_mode,
+        guidance_norm=p.guidance_norm, guidance_schedule=p.guidance_schedule, guidance_substeps=p.guidance_substeps,
+        guidance_last_step=p.guidance_last_step)
     return Planner(sampler=sampler, objective=objective, layout=loaded.layout, horizon=loaded.horizon,
                    dt=loaded.dt, device=device)

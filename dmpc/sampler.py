@@ -10,16 +10,34 @@ Shapes:
 Every tensor that leaves or enters this module is in physical units. The scheduler's math runs in
 the model's normalized space, so each reverse step is wrapped in normalize / unnormalize.
 
-Reward guidance. The paper's update tau <- tau + lambda * Sigma_k * grad R(tau) is defined in the
-diffusion (normalized) space, x = (tau - offset) / scale with a diagonal ``scale`` (D,). There
-grad_x R = scale * grad_tau R, and the step dx = lambda Sigma_k scale grad_tau R is, in physical
-units, d tau = scale * dx:
+Reward guidance (``guidance_mode``). Three ways to push the N candidates up the reward:
+
+``x0`` (the default). At every reverse step but the last, the model's x0 prediction is moved up the
+reward before the scheduler uses it: x0_hat <- x0_hat + lambda_k * d, with d the ascent direction of R
+evaluated on x0_hat (s0 imposed), in normalized space; ``guidance_substeps`` such moves per step,
+each with a fresh gradient. The scheduler then mixes the edited x0_hat into x_{k-1}, and the next
+model call turns an edit of the states into actions that fit them: a state reward reaches the
+actions through the learned joint model. The last step (landing on x_0) is left unguided unless
+``guidance_last_step``, so the plan that is ranked and executed is the model's own prediction and
+not an edit of its states that no action backs.
+``universal`` (Bansal et al.'s universal guidance). The same, but d is the gradient of R(x0_hat(x_k))
+with respect to the model's input x_k, pulled back through the denoiser (one model backward per term
+and substep; about 3x the plan cost of ``x0``).
+``paper`` (Algorithm 1). After the reverse step, tau <- tau + lambda * Sigma_k * grad R(tau). The
+update is defined in normalized space, x = (tau - offset) / scale with a diagonal ``scale`` (D,);
+there grad_x R = scale * grad_tau R, so in physical units
 
     tau <- tau + lambda * Sigma_k * scale**2 * grad_tau R(tau)
 
-i.e. the physical covariance of the reverse transition is diag(scale**2) * Sigma_k.
-Sigma_k = ``scheduler.posterior_variance(k)`` is the variance of q(x_prev | x_k, x_0); it is 0 on
-the step that lands on x_0, so the last step is never guided (its reward gradient is not computed).
+Sigma_k = ``scheduler.posterior_variance(k)`` is 0 on the step that lands on x_0, which is never guided.
+
+Direction and size for ``x0`` / ``universal`` (``guidance_norm``): ``term`` (default) normalizes each
+weighted term's gradient per candidate to unit length and combines them with shares
+|w_i| / sum_j |w_j|, so lambda_k is the length of one move in normalized units (data standard
+deviations) whatever the terms' scales; ``total`` normalizes the gradient of the weighted sum;
+``none`` uses the raw gradient. lambda_k = ``guidance_scale`` x ``schedule(k)``: ``constant`` (1) or
+``sigma`` (sqrt(1 - abar_k), smaller near the data). The entries of the imposed initial state never
+move. docs/runtime.md ("Guidance") has the measured effect and cost of every knob.
 
 Warm starts. A warm start is the previous plan shifted in time; only its first ``warm_rows`` rows
 are real, the rest is padding the shift left behind (with H = 11 and D = 3, 8 of the 12 rows).
@@ -34,6 +52,7 @@ On the Go2 prior, m = 7 warm starts walk only with the prior's tail (docs/runtim
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
@@ -45,6 +64,7 @@ from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 from dmpc.errors import DmpcError, NonFiniteError
 from dmpc.layout import Layout, Trajectory
+from dmpc.rewards.composite import RewardShapeError, gradient_problems
 
 
 class NonFinitePlanError(NonFiniteError):
@@ -61,6 +81,13 @@ class RewardResult(Protocol):
 RewardFn = Callable[[Trajectory], Any]  # returns an object satisfying RewardResult
 WarmTail = Literal["prior", "repeat"]
 WARM_TAILS: tuple[str, ...] = ("prior", "repeat")
+GuidanceMode = Literal["x0", "universal", "paper"]
+GUIDANCE_MODES: tuple[str, ...] = ("x0", "universal", "paper")
+GuidanceNorm = Literal["term", "total", "none"]
+GUIDANCE_NORMS: tuple[str, ...] = ("term", "total", "none")
+GuidanceSchedule = Literal["constant", "sigma"]
+GUIDANCE_SCHEDULES: tuple[str, ...] = ("constant", "sigma")
+DEFAULT_GUIDANCE_SCALE: dict[str, float] = {"x0": 5.0, "universal": 5.0, "paper": 1.0}
 
 
 @dataclass
@@ -90,9 +117,16 @@ class DiffusionSampler:
         constraints: the set C projected onto after each step; None for no constraints.
         layout, dt: how trajectories are read (passed to the reward inside a Trajectory).
         n_candidates: N per environment.
-        guidance_scale: lambda >= 0.
-        guidance: apply the reward-gradient step (2). Off: rewards are used for ranking only.
+        guidance: apply reward guidance. Off: rewards are used for ranking only.
+        guidance_mode: ``x0``, ``universal`` or ``paper`` (see the module docstring).
+        guidance_scale: lambda >= 0; None: the mode's default (``DEFAULT_GUIDANCE_SCALE``).
+        guidance_norm, guidance_schedule, guidance_substeps, guidance_last_step: the ``x0`` /
+            ``universal`` knobs (the paper's update ignores them).
         projection: project onto ``constraints`` (3); has no effect when ``constraints`` is None.
+
+    When the sampler is built, every reward term is checked for a gradient with respect to the
+    trajectory (:func:`dmpc.rewards.composite.gradient_problems`): with guidance on, a term without
+    one is refused (DmpcError naming ``rewards.<term>``); with guidance off, a one-line warning.
 
     The model is used as it is (call ``.eval()`` on it first when it has dropout or batch norm).
     """
@@ -107,17 +141,31 @@ class DiffusionSampler:
         dt: float,
         *,
         n_candidates: int = 16,
-        guidance_scale: float = 1.0,
+        guidance_scale: float | None = None,
         guidance: bool = True,
         projection: bool = True,
         warm_tail: WarmTail = "prior",
+        guidance_mode: GuidanceMode = "x0",
+        guidance_norm: GuidanceNorm = "term",
+        guidance_schedule: GuidanceSchedule = "constant",
+        guidance_substeps: int = 2,
+        guidance_last_step: bool = False,
     ) -> None:
         if layout.dim != wrapper.dim:
             raise DmpcError(f"layout has D = {layout.dim} columns but the model was built for {wrapper.dim}")
         if not isinstance(n_candidates, int) or isinstance(n_candidates, bool) or n_candidates < 1:
             raise DmpcError(f"n_candidates must be a positive integer, got {n_candidates!r}")
+        for what, value, choices in (("guidance_mode", guidance_mode, GUIDANCE_MODES),
+                                     ("guidance_norm", guidance_norm, GUIDANCE_NORMS),
+                                     ("guidance_schedule", guidance_schedule, GUIDANCE_SCHEDULES)):
+            if value not in choices:
+                raise DmpcError(f"unknown {what} {value!r}; valid: {', '.join(choices)}")
+        if guidance_scale is None:
+            guidance_scale = DEFAULT_GUIDANCE_SCALE[guidance_mode]
         if not (math.isfinite(guidance_scale) and guidance_scale >= 0.0):
             raise DmpcError(f"guidance_scale must be a finite number >= 0, got {guidance_scale}")
+        if isinstance(guidance_substeps, bool) or not isinstance(guidance_substeps, int) or guidance_substeps < 1:
+            raise DmpcError(f"guidance_substeps must be a positive integer, got {guidance_substeps!r}")
         if not callable(reward):
             raise DmpcError("reward must be callable: reward(Trajectory) -> result with .total and .terms")
         if constraints is not None and not (callable(getattr(constraints, "project", None))
@@ -139,11 +187,17 @@ class DiffusionSampler:
         self.n_candidates = n_candidates
         self.guidance_scale = float(guidance_scale)
         self.guidance = bool(guidance)
+        self.guidance_mode = guidance_mode
+        self.guidance_norm = guidance_norm
+        self.guidance_schedule = guidance_schedule
+        self.guidance_substeps = guidance_substeps
+        self.guidance_last_step = bool(guidance_last_step)
         self.projection = bool(projection)
         self.state_dim = len(state_idx)
         contiguous = state_idx == list(range(state_idx[0], state_idx[0] + len(state_idx)))
         self._state_cols: slice | list[int] = (slice(state_idx[0], state_idx[-1] + 1) if contiguous
                                               else state_idx)
+        self._check_gradients()
 
     # -- helpers --------------------------------------------------------------------------------
     @property
@@ -174,7 +228,7 @@ class DiffusionSampler:
         return torch.zeros_like(tau) if grad is None else grad
 
     def apply_guidance(self, tau: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Step (2) after the reverse step from ``k``: tau + lambda * Sigma_k * scale**2 * grad_tau R(tau).
+        """The paper's step (2) after the reverse step from ``k``: tau + lambda * Sigma_k * scale**2 * grad_tau R(tau).
 
         ``tau`` (B, H, D) is physical, at noise level prev_timestep(k) (passed to the reward as
         ``Trajectory.k``). Returns the updated trajectory and a 0-dim bool tensor, True when the
@@ -189,12 +243,110 @@ class DiffusionSampler:
         step = (self.guidance_scale * sigma_k) * self.wrapper.scale.square()  # (D,) physical covariance * lambda
         return tau + step * grad, torch.isfinite(grad).all()
 
+    def _check_gradients(self) -> None:
+        """Refuse (guidance on) or warn about (guidance off) reward terms that have no gradient."""
+        gen = torch.Generator(device=self.wrapper.device).manual_seed(0)
+        x = torch.randn((self.n_candidates, self.horizon, self.layout.dim), generator=gen, device=self.wrapper.device,
+                        dtype=self.wrapper.dtype)
+        try:
+            problems = gradient_problems(self.reward, Trajectory(self.wrapper.unnormalize(x), self.layout, self.dt))
+        except RewardShapeError:  # a reward built for one batch size (E x N): checked when it first guides
+            return
+        if not problems:
+            return
+        name, why = next(iter(problems.items()))
+        key = "reward" if name == "total" else f"rewards.{name}"
+        more = f" (and {len(problems) - 1} more term(s))" if len(problems) > 1 else ""
+        if self.guidance and self.guidance_scale > 0.0:
+            raise DmpcError(f"{key}: {why}, so guidance cannot follow it{more}; make it differentiable "
+                            f"or set planner.guidance=false (ranking only)")
+        print(f"warning: {key}: {why}{more}; fine for ranking (guidance is off), but guidance could not "
+              f"follow it", file=sys.stderr)
+
+    def _step_size(self, k: int) -> float:
+        """lambda_k of the x0 / universal modes at reverse step ``k`` (0 on the last step unless guided)."""
+        if self.scheduler.prev_timestep(k) == 0 and not self.guidance_last_step:
+            return 0.0
+        if self.guidance_schedule == "sigma":
+            return self.guidance_scale * math.sqrt(1.0 - self.scheduler.alphas_cumprod[k].item())
+        return self.guidance_scale
+
+    def _free(self, g: torch.Tensor) -> torch.Tensor:
+        """``g`` with the entries of the imposed initial state zeroed (they never move)."""
+        g[:, 0, self._state_cols] = 0.0
+        return g
+
+    def _direction(self, y: torch.Tensor, s0_rows: torch.Tensor,
+                   pullback: Callable[[torch.Tensor], torch.Tensor] | None) -> torch.Tensor:
+        """(B, H, D) normalized: the ascent direction of R at the normalized trajectory ``y``.
+
+        R is evaluated on ``y`` with s0 imposed (k = None: a clean estimate). ``pullback`` maps a
+        gradient with respect to ``y`` to one with respect to the model's input (universal mode).
+        """
+        with torch.enable_grad():
+            leaf = y.detach().requires_grad_(True)
+            out = self._evaluate(self._impose_s0(self.wrapper.unnormalize(leaf).clone(), s0_rows), None)
+            weights = getattr(out, "weights", None)
+            if self.guidance_norm == "term" and isinstance(weights, dict) and getattr(out, "terms", None):
+                parts = [(w, out.terms[n]) for n, w in weights.items() if w != 0.0 and n in out.terms]
+            else:
+                parts = [(1.0, out.total)]
+            scale = sum(abs(w) for w, _ in parts) if self.guidance_norm == "term" else 1.0
+            parts = [(w, r) for w, r in parts if r.requires_grad]
+            if not parts:
+                raise DmpcError("guidance is on but the reward does not depend differentiably on the trajectory")
+            d = torch.zeros_like(y)
+            for i, (w, r) in enumerate(parts):
+                (g,) = torch.autograd.grad((w * r).sum(), leaf, retain_graph=i + 1 < len(parts), allow_unused=True)
+                if g is None:
+                    continue
+                g = self._free(pullback(g) if pullback is not None else g)
+                if self.guidance_norm != "none":
+                    g = g / g.flatten(1).norm(dim=1).clamp_min(1e-12).view(-1, 1, 1)
+                d = d + (abs(w) / scale) * g
+        return d
+
+    def predict(self, x_k: torch.Tensor, k: int, s0_rows: torch.Tensor, repeat: int = 1
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The (guided) x0 prediction at step ``k``: (x0_hat (R, H, D) normalized, 0-dim bool: finite direction).
+
+        ``x_k`` (M, H, D) normalized; the model's prediction is repeated ``repeat`` times per row
+        (``repeat_interleave``, R = M * repeat) and ``s0_rows`` (R, S) are the initial states of the R rows.
+        Without guidance, or in the paper's mode, this is the model's prediction. In modes ``x0`` /
+        ``universal`` it is moved ``guidance_substeps`` times by lambda_k * direction (not where lambda_k = 0).
+        """
+        finite = torch.ones((), dtype=torch.bool, device=x_k.device)
+        k_vec = torch.full((x_k.shape[0],), k, dtype=torch.long, device=x_k.device)
+        step = self._step_size(k) if self.guidance and self.guidance_mode != "paper" else 0.0
+        if step == 0.0:
+            return self.wrapper.model(x_k, k_vec).repeat_interleave(repeat, dim=0), finite
+        pullback = None
+        if self.guidance_mode == "universal":
+            with torch.enable_grad():
+                inp = x_k.detach().requires_grad_(True)
+                pred = self.wrapper.model(inp, k_vec).repeat_interleave(repeat, dim=0)
+
+            def pullback(g: torch.Tensor) -> torch.Tensor:  # J^T g through the denoiser, back on the R rows
+                with torch.enable_grad():
+                    jt = torch.autograd.grad(pred, inp, grad_outputs=g, retain_graph=True)[0]
+                return jt.repeat_interleave(repeat, dim=0) / repeat
+
+            x0 = pred.detach()
+        else:
+            x0 = self.wrapper.model(x_k, k_vec).repeat_interleave(repeat, dim=0)
+        for _ in range(self.guidance_substeps):
+            d = self._direction(x0, s0_rows, pullback)
+            finite &= torch.isfinite(d).all()
+            x0 = x0 + step * d
+        return x0, finite
+
     def prior_tail(self, s0: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         """(E, S) -> (B, H, D) normalized: the model's x0 prediction from noise at the schedule's first step.
 
         One prediction per environment (the model runs on E rows, not B), the initial state imposed on
         row 0 of the noise so that it continues from it, repeated for the N candidates; with guidance
-        on, each candidate then takes that first step's guidance update (Sigma_k of the noisiest step).
+        on, each candidate's copy is guided as at the first step (modes ``x0`` / ``universal``) or takes
+        the first step's update (``paper``, Sigma_k of the noisiest step).
         Used to fill the rows of a warm start that the shifted plan does not cover.
         """
         wrapper, N = self.wrapper, self.n_candidates
@@ -202,8 +354,9 @@ class DiffusionSampler:
         noise = torch.randn((E, H, D), generator=generator, device=s0.device, dtype=wrapper.dtype)
         x = wrapper.normalize(self._impose_s0(wrapper.unnormalize(noise), s0.to(wrapper.dtype)))
         k = self.scheduler.timesteps_from(0)[0]
-        x0 = wrapper.model(x, torch.full((E,), k, dtype=torch.long, device=s0.device)).repeat_interleave(N, dim=0)
-        if self.guidance:  # the first step's guidance, so the tail is not blind to the task
+        s0_rep = s0.to(wrapper.dtype).repeat_interleave(N, dim=0)
+        x0 = self.predict(x, k, s0_rep, repeat=N)[0]  # the model on E rows; x0 / universal: guided on the B rows
+        if self.guidance and self.guidance_mode == "paper":  # the first step's guidance, so the tail sees the task
             x0 = wrapper.normalize(self.apply_guidance(wrapper.unnormalize(x0), k)[0])
         return x0
 
@@ -262,16 +415,17 @@ class DiffusionSampler:
             x = sch.add_noise(x0_warm, noise, timesteps[0])
         tau = self._impose_s0(wrapper.unnormalize(x), s0_rep)  # (B, H, D) physical
 
+        paper = guide and self.guidance_mode == "paper"
         for k in timesteps:
-            k_vec = torch.full((B,), k, dtype=torch.long, device=device)
-            # 1. reverse step: x0 prediction by the model, then the scheduler's k -> k_prev update
+            # 1. reverse step: the model's x0 prediction (modes x0 / universal: moved up R), then k -> k_prev
             x_k = wrapper.normalize(tau)  # (B, H, D) normalized
-            x0_pred = wrapper.model(x_k, k_vec)  # (B, H, D) normalized
+            x0_pred, finite = self.predict(x_k, k, s0_rep)  # (B, H, D) normalized
             ok_model &= torch.isfinite(x0_pred).all()
+            ok_grad &= finite
             tau = wrapper.unnormalize(sch.step(x0_pred, k, x_k, generator))  # (B, H, D) physical, step k_prev
 
-            # 2. reward guidance: tau += lambda * Sigma_k * scale^2 * grad R(tau)   (skipped where Sigma_k = 0)
-            if guide:
+            # 2. the paper's guidance: tau += lambda * Sigma_k * scale^2 * grad R(tau)   (skipped where Sigma_k = 0)
+            if paper:
                 tau, finite = self.apply_guidance(tau, k)
                 ok_grad &= finite
 

@@ -26,7 +26,18 @@ class PlannerSpec(_Strict):
     scheduler: Literal["ddpm", "ddim"] = "ddpm"
     steps: int = Field(10, ge=1, description="K: denoising steps (DDIM: inference steps)")
     guidance: bool = True
-    guidance_scale: float = Field(1.0, ge=0.0, description="lambda in tau += lambda * Sigma_k * grad R")
+    guidance_mode: Literal["x0", "universal", "paper"] = Field(
+        "x0", description="x0: move the model's x0 prediction up R before each reverse step; universal: the same "
+                          "with the gradient taken through the denoiser; paper: tau += lambda * Sigma_k * grad R")
+    guidance_scale: float | None = Field(None, ge=0.0, description="lambda; None: the mode's default (x0 and "
+                                                                   "universal 5, paper 1)")
+    guidance_norm: Literal["term", "total", "none"] = Field(
+        "term", description="x0/universal: each term's gradient to unit length with shares |w_i|/sum|w| (term), "
+                            "the whole gradient to unit length (total), or the raw gradient (none)")
+    guidance_schedule: Literal["constant", "sigma"] = Field(
+        "constant", description="x0/universal: lambda_k = lambda (constant) or lambda sqrt(1 - abar_k) (sigma)")
+    guidance_substeps: int = Field(2, ge=1, description="x0/universal: guidance moves per reverse step")
+    guidance_last_step: bool = Field(False, description="x0/universal: also guide the step that lands on x_0")
     projection: bool = True
     replan_margin: int = Field(3, ge=0, description="D: actions executed from the old plan while replanning")
     cache_skip: int = Field(7, ge=0, description="m: denoising steps skipped by the warm start")

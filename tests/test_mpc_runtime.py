@@ -491,7 +491,7 @@ def toy_sampler(model: ToyModel, *, guidance: bool, scale: float = 100.0, n: int
     ctx = BuildContext(layout=layout, horizon=H_TOY + 1, dt=DT)
     reward = CompositeReward([("goal", 1.0, FieldTargetL2(ctx, field="pos", target=list(goal)))])
     return DiffusionSampler(model.wrapper, model.scheduler, reward, None, layout, DT,  # type: ignore[arg-type]
-                            n_candidates=n, guidance=guidance, guidance_scale=scale)
+                            n_candidates=n, guidance=guidance, guidance_scale=scale, guidance_mode="paper")
 
 
 def closed_loop(ctrl: MPCController, E: int = 16, ticks: int = 50) -> float:

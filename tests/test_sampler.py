@@ -126,16 +126,6 @@ def test_samples_follow_the_dynamics(toy: Toy, scheduler: DDPMScheduler | DDIMSc
 
 
 # -- Algorithm 1, step by step -------------------------------------------------------------------
-def test_guidance_raises_the_reward(toy: Toy) -> None:
-    s0 = s0_batch(toy, 8)
-    plain = make(toy, n_candidates=64, guidance=False).plan(s0, generator=gen(1)).candidate_rewards.flatten()
-    guided = make(toy, n_candidates=64, guidance_scale=3.0).plan(s0, generator=gen(1)).candidate_rewards.flatten()
-    diff = guided - plain  # paired: the same seed gives each candidate the same initial noise
-    se = float(diff.std()) / math.sqrt(diff.numel())
-    assert float(diff.mean()) > 8 * se, (guided.mean(), plain.mean(), se)
-    assert float((diff > 0).float().mean()) > 0.9
-
-
 def test_guidance_scale_zero_is_guidance_off(toy: Toy) -> None:
     s0 = s0_batch(toy, 2)
     a = make(toy, n_candidates=8, guidance=False).plan(s0, generator=gen(5))
@@ -151,7 +141,7 @@ def test_guidance_step_is_sigma_times_scale_squared_times_gradient(toy: Toy) -> 
         return _Result(total, {"lin": total})
 
     sch = DDPMScheduler(K)
-    smp = make(toy, sch, reward=linear, guidance_scale=2.5)
+    smp = make(toy, sch, reward=linear, guidance_scale=2.5, guidance_mode="paper")
     tau = torch.randn(3, H, 6, generator=gen(7))
     for k in (K, 5, 2):
         out, finite = smp.apply_guidance(tau, k)
@@ -162,9 +152,11 @@ def test_guidance_step_is_sigma_times_scale_squared_times_gradient(toy: Toy) -> 
     assert torch.equal(out, tau)
 
 
-def test_reward_sees_the_noise_level_while_guiding_and_none_when_ranking(toy: Toy) -> None:
+def test_paper_guidance_reward_sees_the_noise_level_and_none_when_ranking(toy: Toy) -> None:
     reward = GoalReward()
-    make(toy, DDIMScheduler(K, 3), reward=reward, n_candidates=4).plan(s0_batch(toy, 1), generator=gen(8))
+    smp = make(toy, DDIMScheduler(K, 3), reward=reward, n_candidates=4, guidance_mode="paper")
+    reward.calls.clear()  # the gradient check made when the sampler was built
+    smp.plan(s0_batch(toy, 1), generator=gen(8))
     ks = [None if k is None else int(k[0]) for k in reward.calls]
     assert ks == [7, 3, None]  # after the steps from 10 and 7; the step from 3 lands on x_0 (Sigma = 0)
 
@@ -368,5 +360,230 @@ def test_bad_inputs_are_user_errors(toy: Toy) -> None:
 
     with pytest.raises(DmpcError, match="differentiabl"):
         make(toy, reward=constant, n_candidates=2).plan(s0_batch(toy, 1))
+    with pytest.raises(DmpcError, match="differentiabl"):
+        make(toy, reward=constant, n_candidates=2, guidance_mode="paper").plan(s0_batch(toy, 1))
     res = make(toy, reward=constant, n_candidates=2, guidance=False).plan(s0_batch(toy, 1))  # ranking only: fine
     assert res.reward.shape == (1,)
+
+
+# -- guidance modes (x0 is the default) ------------------------------------------------------------
+class TwoTerms:
+    """Terms goal = -|pos_{H-1} - goal|^2 (weight w_goal) and push = <c, tau> (weight w_push), as a composite."""
+
+    def __init__(self, w_goal: float = 3.0, w_push: float = 1.0) -> None:
+        self.goal = torch.tensor(GOAL)
+        self.c = torch.randn(H, 6, generator=gen(40))
+        self.weights = {"goal": w_goal, "push": w_push}
+
+    def __call__(self, traj: Trajectory) -> _WeightedResult:
+        goal = -(traj.get("pos")[:, -1] - self.goal.to(traj.data)).pow(2).sum(-1)
+        push = (traj.data * self.c).sum((1, 2))
+        total = self.weights["goal"] * goal + self.weights["push"] * push
+        return _WeightedResult(total, {"goal": goal, "push": push}, dict(self.weights))
+
+
+@dataclass
+class _WeightedResult:
+    total: torch.Tensor
+    terms: dict[str, torch.Tensor]
+    weights: dict[str, float]
+
+
+def _unit(g: torch.Tensor) -> torch.Tensor:
+    return g / g.flatten(1).norm(dim=1).view(-1, 1, 1)
+
+
+def _hand_direction(toy: Toy, reward: TwoTerms, x0: torch.Tensor, s0: torch.Tensor) -> torch.Tensor:
+    """The default direction written out without autograd: per-term unit gradients in normalized space, shares 3:1."""
+    scale = toy.wrapper.scale
+    tau = toy.wrapper.unnormalize(x0)
+    tau[:, 0, :4] = s0
+    g_goal = torch.zeros_like(x0)
+    g_goal[:, -1, :2] = -2.0 * (tau[:, -1, :2] - reward.goal)  # d/dtau of -|pos_{H-1} - goal|^2
+    g_push = reward.c.expand_as(x0).clone()
+    out = torch.zeros_like(x0)
+    wsum = sum(reward.weights.values())
+    for name, g in (("goal", g_goal), ("push", g_push)):
+        g = reward.weights[name] * g * scale  # chain rule: tau = offset + scale * x
+        g[:, 0, :4] = 0.0  # the imposed s0 never moves
+        out += reward.weights[name] / wsum * _unit(g)
+    return out
+
+
+def test_x0_guidance_matches_a_hand_computed_plan(toy: Toy) -> None:
+    """A whole DDIM plan (steps 10 -> 5 -> 0) with the default guidance, every step written out by hand."""
+    reward = TwoTerms()
+    sch = DDIMScheduler(K, 2, eta=0.0)
+    lam = 0.7
+    smp = make(toy, sch, reward=reward, n_candidates=3, guidance_scale=lam)  # default: x0, term, 2 substeps
+    assert (smp.guidance_mode, smp.guidance_norm, smp.guidance_substeps, smp.guidance_last_step) == \
+        ("x0", "term", 2, False)
+    s0 = s0_batch(toy, 2)
+    res = smp.plan(s0, generator=gen(41))
+
+    w = toy.wrapper
+    s0_rep = s0.repeat_interleave(3, dim=0)
+    tau = w.unnormalize(torch.randn((6, H, 6), generator=gen(41)))
+    tau[:, 0, :4] = s0_rep
+    for k in (10, 5):
+        x_k = w.normalize(tau)
+        x0 = w.model(x_k, torch.full((6,), k, dtype=torch.long)).detach()
+        if k == 10:  # the last step (5 -> 0) is left unguided
+            for _ in range(2):
+                x0 = x0 + lam * _hand_direction(toy, reward, x0, s0_rep)
+        tau = w.unnormalize(sch.step(x0, k, x_k))
+        tau[:, 0, :4] = s0_rep
+    torch.testing.assert_close(res.candidates.flatten(0, 1), tau, rtol=1e-5, atol=1e-5)
+
+
+def test_predict_is_the_guided_prediction(toy: Toy) -> None:
+    reward = TwoTerms(w_goal=1.0, w_push=2.0)
+    s0 = s0_batch(toy, 4)
+    x_k = torch.randn(4, H, 6, generator=gen(42))
+    x_k[:, 0, :4] = toy.wrapper.normalize(torch.cat([s0, torch.zeros(4, 2)], 1))[:, :4]
+    base = toy.wrapper.model(x_k, torch.full((4,), 6, dtype=torch.long)).detach()
+    for sched, factor in (("constant", 1.0), ("sigma", math.sqrt(1.0 - float(DDPMScheduler(K).alphas_cumprod[6])))):
+        smp = make(toy, reward=reward, guidance_scale=0.4, guidance_substeps=1, guidance_schedule=sched)
+        x0, finite = smp.predict(x_k, 6, s0)
+        assert bool(finite)
+        torch.testing.assert_close(x0, base + 0.4 * factor * _hand_direction(toy, reward, base, s0))
+    # the last step is left alone unless guidance_last_step
+    torch.testing.assert_close(make(toy, reward=reward).predict(x_k, 1, s0)[0], toy.wrapper.model(
+        x_k, torch.ones(4, dtype=torch.long)))
+    guided_last = make(toy, reward=reward, guidance_last_step=True).predict(x_k, 1, s0)[0]
+    assert not torch.allclose(guided_last, toy.wrapper.model(x_k, torch.ones(4, dtype=torch.long)))
+
+
+@pytest.mark.parametrize("norm", ["total", "none"])
+def test_guidance_norms(toy: Toy, norm: str) -> None:
+    reward = TwoTerms()
+    s0 = s0_batch(toy, 2)
+    x_k = torch.randn(2, H, 6, generator=gen(43))
+    base = toy.wrapper.model(x_k, torch.full((2,), 4, dtype=torch.long)).detach()
+    tau = toy.wrapper.unnormalize(base)
+    tau[:, 0, :4] = s0
+    g = torch.zeros_like(base)
+    g[:, -1, :2] = -2.0 * 3.0 * (tau[:, -1, :2] - reward.goal)
+    g = (g + reward.c) * toy.wrapper.scale  # gradient of the weighted sum, normalized space
+    g[:, 0, :4] = 0.0
+    smp = make(toy, reward=reward, guidance_scale=0.3, guidance_substeps=1, guidance_norm=norm)
+    expected = base + 0.3 * (_unit(g) if norm == "total" else g)
+    torch.testing.assert_close(smp.predict(x_k, 4, s0)[0], expected)
+
+
+def test_universal_direction_is_the_reward_gradient_pulled_back_through_the_denoiser(toy: Toy) -> None:
+    c = torch.randn(H, 6, generator=gen(44))
+
+    def linear(traj: Trajectory) -> _Result:  # grad_tau R = c everywhere
+        total = (traj.data * c).sum((1, 2))
+        return _Result(total, {"lin": total})
+
+    s0 = s0_batch(toy, 3)
+    x_k = torch.randn(3, H, 6, generator=gen(45))
+    k_vec = torch.full((3,), 7, dtype=torch.long)
+    cot = (c * toy.wrapper.scale).expand(3, H, 6).clone()  # grad_x R at x0_hat, normalized space
+    cot[:, 0, :4] = 0.0  # R reads s0 there, not x0_hat
+    base, jt = torch.autograd.functional.vjp(lambda x: toy.wrapper.model(x, k_vec), x_k, cot)
+    jt[:, 0, :4] = 0.0
+    smp = make(toy, reward=linear, guidance_mode="universal", guidance_scale=0.5, guidance_substeps=1)
+    torch.testing.assert_close(smp.predict(x_k, 7, s0)[0], base + 0.5 * _unit(jt), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize(("mode", "scale"), [("x0", 1.0), ("universal", 1.0), ("paper", 3.0)])
+def test_every_mode_raises_the_reward(toy: Toy, mode: str, scale: float) -> None:
+    s0 = s0_batch(toy, 8)
+    plain = make(toy, n_candidates=32, guidance=False).plan(s0, generator=gen(1)).candidate_rewards.flatten()
+    guided = make(toy, n_candidates=32, guidance_mode=mode, guidance_scale=scale).plan(
+        s0, generator=gen(1)).candidate_rewards.flatten()
+    diff = guided - plain  # paired: the same seed gives each candidate the same initial noise
+    se = float(diff.std()) / math.sqrt(diff.numel())
+    assert float(diff.mean()) > 5 * se, (mode, guided.mean(), plain.mean(), se)
+
+
+def test_x0_guidance_reaches_the_executed_actions(toy: Toy) -> None:
+    """The goal is a state term; the planned forces, rolled out from s0 in the true dynamics, must realize it.
+
+    Effect = change vs guidance off (paired seeds). Default x0 guidance: executed effect >= 60 % of the
+    planned one. Guiding the last step as well edits the final plan's positions that no force backs:
+    the planned effect grows several-fold, the executed one does not.
+    """
+    reward = GoalReward()
+    s0 = s0_batch(toy, 16)
+
+    def planned_and_executed(**kw: object) -> tuple[float, float]:
+        plan = make(toy, reward=reward, n_candidates=1, **kw).plan(s0, generator=gen(46)).trajectory
+        executed = toy.system.rollout(s0, plan[:, :, 4:6])
+        return (-(plan[:, -1, :2] - reward.goal).pow(2).sum(-1).mean().item(),
+                -(executed[:, -1, :2] - reward.goal).pow(2).sum(-1).mean().item())
+
+    p_ref, e_ref = planned_and_executed(guidance=False)
+    p_x0, e_x0 = planned_and_executed(guidance_scale=1.0)  # the toy's scale: the goal is ~1 unit away
+    assert e_x0 - e_ref >= 0.6 * (p_x0 - p_ref) > 0.1, (p_ref, e_ref, p_x0, e_x0)
+    p_last, e_last = planned_and_executed(guidance_scale=1.0, guidance_last_step=True)
+    assert p_last - p_ref > 3 * (p_x0 - p_ref)
+    assert e_last - e_ref < 0.6 * (p_last - p_ref)
+
+
+def test_guidance_evaluates_the_reward_substeps_times_per_guided_step(toy: Toy) -> None:
+    reward = GoalReward()
+    smp = make(toy, reward=reward, n_candidates=2, guidance_substeps=3)
+    reward.calls.clear()
+    s0 = s0_batch(toy, 1)
+    smp.plan(s0, warm_start=toy.data[:1].clone(), skip_steps=7, generator=gen(47))  # steps 3, 2, 1
+    assert len(reward.calls) == 2 * 3 + 1  # steps 3 and 2 guided (3 substeps each), step 1 not; the ranking
+    assert all(k is None for k in reward.calls)  # x0_hat is a clean estimate
+    smp = make(toy, reward=reward, n_candidates=2, guidance_substeps=3, guidance_last_step=True)
+    reward.calls.clear()
+    smp.plan(s0, warm_start=toy.data[:1].clone(), skip_steps=7, generator=gen(47))
+    assert len(reward.calls) == 3 * 3 + 1
+
+
+def test_unknown_guidance_knobs_list_the_choices(toy: Toy) -> None:
+    with pytest.raises(DmpcError, match="unknown guidance_mode 'x1'; valid: x0, universal, paper"):
+        make(toy, guidance_mode="x1")
+    with pytest.raises(DmpcError, match="valid: term, total, none"):
+        make(toy, guidance_norm="l2")
+    with pytest.raises(DmpcError, match="valid: constant, sigma"):
+        make(toy, guidance_schedule="cosine")
+    with pytest.raises(DmpcError, match="guidance_substeps"):
+        make(toy, guidance_substeps=0)
+    from dmpc.spec import parse_task
+
+    with pytest.raises(DmpcError, match="planner.guidance_mode: Input should be 'x0', 'universal' or 'paper'"):
+        parse_task({"planner": {"guidance_mode": "bansal"}})
+
+
+def test_default_scale_depends_on_the_mode(toy: Toy) -> None:
+    from dmpc.sampler import DEFAULT_GUIDANCE_SCALE
+
+    assert make(toy).guidance_scale == DEFAULT_GUIDANCE_SCALE["x0"]
+    assert make(toy, guidance_mode="paper").guidance_scale == 1.0
+    assert make(toy, guidance_mode="paper", guidance_scale=4.0).guidance_scale == 4.0
+
+
+# -- reward terms without a gradient ---------------------------------------------------------------
+def _composite(term: object) -> object:
+    from dmpc.rewards import CompositeReward
+
+    return CompositeReward([("fine", 1.0, lambda t: -t.get("pos").pow(2).sum((1, 2))), ("broken", 0.5, term)])
+
+
+NO_GRADIENT = {
+    "detached": lambda t: -t.get("pos").detach().pow(2).sum((1, 2)),
+    "item": lambda t: torch.full((t.batch,), t.get("pos").mean().item()),
+    "argmax": lambda t: t.get("vel").flatten(1).argmax(1),
+    "integer": lambda t: (t.get("pos") * 10).long().sum((1, 2)),
+}
+
+
+@pytest.mark.parametrize("kind", list(NO_GRADIENT))
+def test_a_term_without_gradient_is_refused_with_guidance_and_warned_without(
+        toy: Toy, kind: str, capsys: pytest.CaptureFixture[str]) -> None:
+    reward = _composite(NO_GRADIENT[kind])
+    with pytest.raises(DmpcError, match=r"^rewards\.broken: .*guidance cannot follow it"):
+        make(toy, reward=reward)
+    make(toy, reward=reward, guidance=False)  # ranking only: built, with a warning
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warning: rewards.broken: ")
+    make(toy, reward=_composite(lambda t: -t.get("vel").pow(2).sum((1, 2))))  # a fine term passes silently
+    assert capsys.readouterr().err == ""

@@ -6,7 +6,12 @@ n_candidates: 16
 scheduler: ddpm
 steps: 10
 guidance: true
-guidance_scale: 1.0
+guidance_mode: x0
+guidance_scale: null
+guidance_norm: term
+guidance_schedule: constant
+guidance_substeps: 2
+guidance_last_step: false
 projection: true
 replan_margin: 3
 cache_skip: 7
