@@ -13,9 +13,9 @@ defaults:
 
 name: height_transition
 description: walk at 0.5 m/s at 0.25 m, then lower the base to 0.18 m (neural base-height reward)
-# The reward model's gradient is small next to the sampler's noise, so the task strengthens guidance.
-planner:
-  guidance_scale: 10.0
+# The default guidance (planner.guidance_mode=x0) moves each step's x0 prediction up the normalized height
+# gradient, so the model turns the lower trunk into actions: settles at 0.181 m (paper mode, even with
+# guidance_scale 10: 0.204 m). Measured in docs/runtime.md ("Guidance").
 rewards:
   height_nominal:
     term: neural_reward
