@@ -71,6 +71,8 @@ def _plugins(args: argparse.Namespace) -> int:
 def _validate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("task", help="task YAML file")
     p.add_argument("overrides", nargs="*", help="Hydra overrides key=value")
+    p.add_argument("--allow-env", action="store_true",
+                   help="let the task read environment variables (${oc.env:NAME}); refused otherwise")
 
 
 @command("validate", "compose and check a task; print the resolved task", _validate_args)
@@ -79,7 +81,7 @@ def _validate(args: argparse.Namespace) -> int:
 
     from dmpc.task import load_task, resolve_layout
 
-    task = load_task(args.task, args.overrides)
+    task = load_task(args.task, args.overrides, allow_env=args.allow_env)
     layout, dt = resolve_layout(task.spec)
     objective = task.build_objective(layout, task.spec.planner.horizon + 1, dt)
     out = console()

@@ -14,6 +14,8 @@ A task file's defaults list may pull snippets from four places, searched in this
 
 from __future__ import annotations
 
+import re
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -48,25 +50,170 @@ def check_task_file(task_file: str | Path) -> Path:
     return path.resolve()
 
 
-def compose_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
-    """Compose ``task_file`` with ``overrides``; return the resolved plain dict (no ``hydra`` key)."""
+# -- security: a task file configures dmpc, never Hydra -------------------------------------------
+# Hydra instantiates objects named in its own config (callbacks, launcher, sweeper, logging
+# handlers), so a task's ``hydra:`` block would be code execution. A task may not touch that node;
+# the command line may choose a launcher and set its plain parameters.
+ALLOWED_RESOLVERS = frozenset({"oc.select", "oc.dict.keys", "oc.dict.values", "oc.create", "oc.decode",
+                               "oc.deprecated"})
+MACHINE_RESOLVERS = frozenset({"oc.env", "hydra", "now"})  # read the machine: only with allow_env
+_HYDRA_VOLATILE = ("job.config_name", "job.name", "job.override_dirname", "job.id", "job.num", "searchpath",
+                   "runtime", "overrides")
+_RESOLVER = re.compile(r"\$\{\s*([A-Za-z_][\w.\-]*)\s*:")
+
+
+def split_overrides(overrides: list[str] | tuple[str, ...]) -> tuple[list[str], list[str]]:
+    """(task overrides, hydra overrides); a hydra override other than the launcher's is refused."""
+    task, hydra_ov = [], []
+    for o in overrides:
+        key = o.lstrip("+~").split("=", 1)[0].strip()
+        if key != "hydra" and not key.startswith(("hydra.", "hydra/")):
+            task.append(o)
+            continue
+        plain = o.split("=", 1)[0].strip()
+        param = key[len("hydra.launcher."):] if key.startswith("hydra.launcher.") else ""
+        if (plain == "hydra/launcher" and "=" in o) or (param and not param.startswith("_") and "." not in param
+                                                         and "=" in o and not plain.startswith(("+", "~"))):
+            hydra_ov.append(o)
+            continue
+        raise DmpcError(f"overrides: '{o}': Hydra's own settings cannot be changed from dmpc; only "
+                        f"hydra/launcher=NAME and hydra.launcher.KEY=VALUE are allowed")
+    return task, hydra_ov
+
+
+@lru_cache(maxsize=16)
+def _reference_hydra(hydra_overrides: tuple[str, ...]) -> dict[str, Any]:
+    """Hydra's own config node for an empty primary config and ``hydra_overrides`` (what a task may not change)."""
+    import tempfile
+
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "dmpc_empty.yaml").write_text("{}\n")
+        GlobalHydra.instance().clear()
+        try:
+            with initialize_config_dir(config_dir=tmp, version_base="1.3"):
+                cfg = compose(config_name="dmpc_empty", overrides=list(hydra_overrides), return_hydra_config=True)
+        except Exception as exc:
+            raise DmpcError(f"overrides: {hydra_message(exc)}") from None
+        finally:
+            GlobalHydra.instance().clear()
+    node = OmegaConf.to_container(cfg.hydra, resolve=False)
+    assert isinstance(node, dict)
+    return _strip_volatile(node)
+
+
+def _strip_volatile(node: dict[str, Any]) -> dict[str, Any]:
+    out = {k: v for k, v in node.items() if k not in ("searchpath", "runtime", "overrides")}
+    out["job"] = {k: v for k, v in dict(out.get("job") or {}).items()
+                  if f"job.{k}" not in _HYDRA_VOLATILE}
+    return out
+
+
+def _first_difference(a: Any, b: Any, path: str) -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            if k not in a or k not in b:
+                return f"{path}.{k}"
+            found = _first_difference(a[k], b[k], f"{path}.{k}")
+            if found:
+                return found
+        return None
+    return None if a == b else path
+
+
+def _refuse_hydra_block(task_hydra: dict[str, Any], hydra_overrides: list[str], name: str) -> None:
+    """A task (or a snippet it composes) that sets anything under ``hydra`` is refused."""
+    where = _first_difference(_strip_volatile(task_hydra), _reference_hydra(tuple(hydra_overrides)), "hydra")
+    if where is not None:
+        _refuse(name, where)
+
+
+def _prescan(path: Path) -> None:
+    """Refuse a top-level ``hydra:`` key or an ``override hydra/...`` default in the task file itself, before
+    Hydra composes it (a structured Hydra node may fail to compose with a less helpful message)."""
+    import yaml
+
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, OSError, UnicodeDecodeError):
+        return  # composition reports it
+    if not isinstance(raw, dict):
+        return
+    if "hydra" in raw:
+        _refuse(path.name, "hydra")
+    for entry in raw.get("defaults") or []:
+        keys = list(entry) if isinstance(entry, dict) else [entry] if isinstance(entry, str) else []
+        for key in keys:
+            text = str(key).strip()
+            if text.startswith(("hydra/", "override hydra", "/hydra")):
+                _refuse(path.name, f"defaults: {text}")
+
+
+def _refuse(name: str, where: str) -> None:
+    raise DmpcError(f"{name}: {where}: a task may not configure Hydra (its callbacks, launcher, sweeper and "
+                    f"logging would run code); remove the 'hydra:' block or the 'override hydra/...' default "
+                    f"and pass hydra/launcher=NAME on the command line")
+
+
+def _check_resolvers(node: Any, path: str, allow_env: bool, name: str) -> None:
+    """Refuse interpolations that call a resolver outside the safe set (``oc.env`` etc. unless ``allow_env``)."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            _check_resolvers(v, f"{path}.{k}" if path else str(k), allow_env, name)
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            _check_resolvers(v, f"{path}[{i}]", allow_env, name)
+    elif isinstance(node, str) and "${" in node:
+        for resolver in _RESOLVER.findall(node):
+            if resolver in ALLOWED_RESOLVERS or (allow_env and resolver in MACHINE_RESOLVERS):
+                continue
+            hint = " (pass --allow-env to let a task read the environment)" if resolver in MACHINE_RESOLVERS else ""
+            raise DmpcError(f"{name}: {path or '(top level)'}: resolver '{resolver}' is not allowed in a task; "
+                            f"allowed: {', '.join(sorted(ALLOWED_RESOLVERS))}{hint}")
+
+
+def compose_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] = (), *,
+                 allow_env: bool = False) -> dict[str, Any]:
+    """Compose ``task_file`` with ``overrides``; return the resolved plain dict (no ``hydra`` key).
+
+    Refused, each with a one-line DmpcError: anything the task sets under ``hydra`` (callbacks,
+    launcher, sweeper, logging: Hydra would instantiate them), a hydra override other than the
+    launcher's, and resolvers that read the machine (``oc.env``, ``hydra:``, ``now:``) unless
+    ``allow_env``.
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf, open_dict
+
     path = check_task_file(task_file)
+    _, hydra_overrides = split_overrides(overrides)
+    _prescan(path)
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(path.parent), version_base="1.3"):
-            cfg = compose(config_name=path.stem, overrides=[*overrides, searchpath_override(path)])
-            data = OmegaConf.to_container(cfg, resolve=True)
+            cfg = compose(config_name=path.stem, overrides=[*overrides, searchpath_override(path)],
+                          return_hydra_config=True)
+        raw = OmegaConf.to_container(cfg, resolve=False)
     except DmpcError:
         raise
     except Exception as exc:  # Hydra/OmegaConf raise many types; all mean "bad task or override"
         raise DmpcError(f"{path.name}: {hydra_message(exc)}") from None
+    finally:
+        GlobalHydra.instance().clear()
+    assert isinstance(raw, dict)
+    _refuse_hydra_block(dict(raw.pop("hydra", None) or {}), hydra_overrides, path.name)
+    _check_resolvers(raw, "", allow_env, path.name)
+    try:
+        with open_dict(cfg):
+            del cfg["hydra"]
+        data = OmegaConf.to_container(cfg, resolve=True)
+    except Exception as exc:
+        raise DmpcError(f"{path.name}: {hydra_message(exc)}") from None
     assert isinstance(data, dict)
-    data.pop("hydra", None)
     return data
 
 

@@ -85,12 +85,16 @@ def _term(kind: registry.TermKind, name: str, where: str) -> registry.TermInfo:
     return terms[name]
 
 
-def load_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Task:
-    """Compose, validate and load plugins; check term names and parameters (layout-free checks)."""
-    from dmpc.config import compose_task
+def load_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] = (), *,
+              allow_env: bool = False) -> Task:
+    """Compose, validate and load plugins; check term names and parameters (layout-free checks).
+
+    ``allow_env`` lets the task read the machine through ``${oc.env:...}`` (refused otherwise).
+    """
+    from dmpc.config import compose_task, split_overrides
 
     path = Path(task_file).resolve() if Path(task_file).exists() else Path(task_file)
-    data = compose_task(task_file, overrides)
+    data = compose_task(task_file, split_overrides(overrides)[0], allow_env=allow_env)
     spec = parse_task(data, source=Path(task_file).name)
     registry.load_all(spec.plugins, base_dir=path.parent)
     for name, r in spec.rewards.items():

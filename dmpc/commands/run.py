@@ -35,6 +35,8 @@ def _args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="results folder (single run) or sweep folder (-m)")
     p.add_argument("--no-live", dest="live", action="store_false", help="no live view; print the summary only")
     p.add_argument("--video", action="store_true", help="also render a clip of the first episode")
+    p.add_argument("--allow-env", action="store_true",
+                   help="let the task read environment variables (${oc.env:NAME}); refused otherwise")
 
 
 @command("run", "run a task in closed loop (or sweep it with -m) and summarize", _args)
@@ -43,7 +45,7 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.multirun:
         return _sweep(args)
-    task = load_task(args.task, args.overrides)
+    task = load_task(args.task, args.overrides, allow_env=args.allow_env)
     out = args.out or _default_out(task.spec.name, task.spec.run.output_dir)
     summary = run_one(task, out, args.overrides, live=args.live and task.spec.run.live and sys.stdout.isatty(),
                       video=args.video or task.spec.run.video)
@@ -172,24 +174,50 @@ def _label(combo: list[str], swept: list[str]) -> str:
     return ",".join(parts) or "default"
 
 
+def task_digest(config: dict[str, Any]) -> str:
+    """A short hash of a resolved task: a sweep job is done only for the task it was run with."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def job_done(folder: Path, digest: str) -> bool:
+    """True when ``folder`` holds a readable summary.json of a run of the task with ``digest``."""
+    stamp, summary = folder / "task.sha256", folder / "summary.json"
+    if not (stamp.is_file() and summary.is_file()) or stamp.read_text().strip() != digest:
+        return False
+    try:
+        json.loads(summary.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return False
+    return True
+
+
 def _sweep(args: argparse.Namespace) -> int:
-    from dmpc.config import check_task_file, searchpath_override
+    """Compose and validate every combination, then let Hydra's launcher run one job per combination.
+
+    Hydra never sees the task file: its primary config is a file dmpc writes, holding only the job
+    index that selects a combination from ``sweep.json``; each job composes its task through the
+    same checked path as a single run (:func:`dmpc.task.load_task`).
+    """
+    from dmpc.config import check_task_file, split_overrides
     from dmpc.task import load_task
 
-    combos, swept = sweep_combinations(args.overrides)
-    first = None
-    for combo in combos:  # a wrong value fails here, before any job runs
-        task = load_task(args.task, combo)
-        first = first or task
-    assert first is not None
+    task_overrides, hydra_overrides = split_overrides(args.overrides)
+    combos, swept = sweep_combinations(task_overrides)
+    tasks = [load_task(args.task, combo, allow_env=args.allow_env) for combo in combos]  # fail before any job
     path = check_task_file(args.task)
     digest = hashlib.sha256(json.dumps(sorted(args.overrides)).encode()).hexdigest()[:8]
-    sweep_dir = (args.out or Path("runs") / first.spec.name / f"sweep-{digest}").resolve()
-    done = [i for i in range(len(combos)) if (sweep_dir / _job_dirname(i) / "summary.json").is_file()]
+    sweep_dir = (args.out or Path("runs") / tasks[0].spec.name / f"sweep-{digest}").resolve()
+    digests = [task_digest(t.config) for t in tasks]
+    done = [i for i in range(len(combos)) if job_done(sweep_dir / _job_dirname(i), digests[i])]
     if done:
         print(f"dmpc run: resuming sweep in {sweep_dir}: {len(done)} of {len(combos)} runs already done")
-    _launch_hydra(path, args.overrides, sweep_dir, searchpath_override(path))
-    rows = collect_sweep(sweep_dir, [_label(c, swept) for c in combos])
+    from dmpc.io.files import atomic_write_text, ensure_dir
+
+    ensure_dir(sweep_dir)
+    plan = {"task_file": str(path), "combos": combos, "digests": digests, "allow_env": bool(args.allow_env)}
+    atomic_write_text(sweep_dir / "sweep.json", json.dumps(plan, indent=2))
+    _launch_hydra(sweep_dir, len(combos), hydra_overrides)
+    rows = collect_sweep(sweep_dir, [_label(c, swept) for c in combos], digests)
     print_comparison(rows, sweep_dir)
     missing = [r for r in rows if r["status"] != "done"]
     return 1 if missing else 0
@@ -200,66 +228,68 @@ def _job_dirname(index: int) -> str:
     return str(index)
 
 
-def _launch_hydra(path: Path, overrides: list[str], sweep_dir: Path, searchpath: str) -> None:
-    """Run Hydra's multirun on ``path`` with ``overrides``; jobs call :func:`_hydra_job`."""
+def _launch_hydra(sweep_dir: Path, n_jobs: int, hydra_overrides: list[str]) -> None:
+    """Run Hydra's multirun over the job indices 0..n_jobs-1; each job calls :func:`_hydra_job`."""
+    import tempfile
+
     import hydra
 
-    argv = [
-        "dmpc-run", "--config-path", str(path.parent), "--config-name", path.stem, "--multirun",
-        searchpath, f"hydra.sweep.dir={sweep_dir}", "hydra.sweep.subdir=${hydra:job.num}",
-        "hydra.job.chdir=false", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled",
-        f"+_dmpc_task_file={path}", *overrides,
-    ]
-    main = hydra.main(version_base="1.3", config_path=None, config_name=None)(_hydra_job)
-    old = sys.argv
-    sys.argv = argv
-    try:
-        main()
-    finally:
-        sys.argv = old
+    with tempfile.TemporaryDirectory(prefix="dmpc-sweep-") as conf_dir:
+        (Path(conf_dir) / "dmpc_sweep.yaml").write_text(f"_dmpc_sweep: {json.dumps(str(sweep_dir))}\n_dmpc_job: 0\n")
+        argv = [
+            "dmpc-run", "--config-path", conf_dir, "--config-name", "dmpc_sweep", "--multirun",
+            f"hydra.sweep.dir={sweep_dir}", "hydra.sweep.subdir=${hydra:job.num}", "hydra.job.chdir=false",
+            "hydra/job_logging=disabled", "hydra/hydra_logging=disabled", "hydra.output_subdir=null",
+            "_dmpc_job=" + ",".join(str(i) for i in range(n_jobs)), *hydra_overrides,
+        ]
+        main = hydra.main(version_base="1.3", config_path=None, config_name=None)(_hydra_job)
+        old = sys.argv
+        sys.argv = argv
+        try:
+            main()
+        finally:
+            sys.argv = old
 
 
 def _hydra_job(cfg: Any) -> float | None:
-    """One sweep job (runs in the launcher's process): compose -> validate -> run, unless already done."""
-    from hydra.core.hydra_config import HydraConfig
-    from omegaconf import OmegaConf
+    """One sweep job (runs in the launcher's process): its combination -> load_task -> run, unless done."""
+    from dmpc.io.files import atomic_write_text
+    from dmpc.task import load_task
 
-    from dmpc import registry
-    from dmpc.spec import parse_task
-    from dmpc.task import Task
-
-    hc = HydraConfig.get()
-    out = Path(hc.runtime.output_dir)
-    overrides = [o for o in hc.overrides.task if not o.startswith("+_dmpc_task_file")]
-    if (out / "summary.json").is_file():
-        print(f"skip [{out.name}] (done before) {' '.join(overrides)}")
+    sweep_dir = Path(str(cfg._dmpc_sweep))
+    index = int(cfg._dmpc_job)
+    plan = json.loads((sweep_dir / "sweep.json").read_text())
+    combo, digest = plan["combos"][index], plan["digests"][index]
+    out = sweep_dir / _job_dirname(index)
+    if job_done(out, digest):
+        print(f"skip [{out.name}] (done before) {' '.join(combo)}")
         return None
-    data = OmegaConf.to_container(cfg, resolve=True)
-    assert isinstance(data, dict)
-    task_file = Path(str(data.pop("_dmpc_task_file")))
-    data.pop("hydra", None)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("summary.json", "error.txt"):
+        (out / stale).unlink(missing_ok=True)
     try:
-        spec = parse_task(data, source=task_file.name)
-        registry.load_all(spec.plugins, base_dir=task_file.parent)
-        task = Task(spec=spec, config=data, path=task_file)
-        summary = run_one(task, out, overrides, live=False, video=spec.run.video)
+        task = load_task(plan["task_file"], combo, allow_env=bool(plan.get("allow_env")))
+        if task_digest(task.config) != digest:
+            raise DmpcError(f"{Path(plan['task_file']).name} changed while the sweep ran; run it again")
+        atomic_write_text(out / "task.sha256", digest + "\n")
+        summary = run_one(task, out, combo, live=False, video=task.spec.run.video)
     except DmpcError as exc:
-        (out / "error.txt").write_text(str(exc) + "\n")
+        atomic_write_text(out / "error.txt", str(exc) + "\n")
         print(f"dmpc run: {out.name}: error: {exc}", file=sys.stderr)
         return None
     ev = "n/a" if summary.velocity_error is None else f"{summary.velocity_error:.1%}"
-    print(f"done [{out.name}] {' '.join(overrides)}: stability {summary.stability:.0%}, E_v {ev}")
+    print(f"done [{out.name}] {' '.join(combo)}: stability {summary.stability:.0%}, E_v {ev}")
     return summary.stability
 
 
-def collect_sweep(sweep_dir: Path, labels: list[str]) -> list[dict[str, Any]]:
+def collect_sweep(sweep_dir: Path, labels: list[str], digests: list[str]) -> list[dict[str, Any]]:
     """One row per sweep job (in job order): its label, status and the summary's key measures."""
     rows = []
     for index, label in enumerate(labels):
         folder = sweep_dir / _job_dirname(index)
         row: dict[str, Any] = {"run": label, "folder": str(folder)}
         summary = folder / "summary.json"
-        if summary.is_file():
+        if job_done(folder, digests[index]):
             data = json.loads(summary.read_text())
             row["status"] = "done"
             row.update({k: data.get(k) for k in SUMMARY_KEYS})
