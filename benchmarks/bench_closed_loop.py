@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from dmpc.commands.run import run_one
+from dmpc.cli.run import run_one
 from dmpc.task import load_task
 
 REAR_CALVES = ("RR_calf", "RL_calf")

@@ -4,7 +4,7 @@
     python benchmarks/bench_collect.py --episodes 16 --seconds 10 --workers 1 2 --start-method spawn
     python benchmarks/bench_collect.py --json results.json
 
-Each row is one real :func:`dmpc.data.collect.collect` run into a fresh file in a temp directory
+Each row is one real :func:`dmpc.apps.collect.collect` run into a fresh file in a temp directory
 (worker start, env construction, the demonstrator, pickling episodes back to the main process and
 the fsynced HDF5 writes all included; the progress bar is off). ``baseline`` runs the same specs
 through ``Go2Recipe.run`` in this process (env + demonstrator + recording arrays, no file, no
@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from dmpc.data.collect import CollectOptions, Go2Recipe, _start_method, collect
+from dmpc.apps.collect import CollectOptions, Go2Recipe, _start_method, collect
 
 
 def cpu_seconds() -> float:

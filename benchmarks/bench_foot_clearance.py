@@ -5,7 +5,7 @@
 Each task runs its closed loop (lockstep MPC, the task's planner) on the Go2's rough terrain; from the
 simulator's privileged ``foot_pos`` / ``foot_contact`` the clearance of every swing foot above the stance
 feet is measured per step (the same definition as the ``foot_clearance`` reward-model label,
-:func:`dmpc.reward_models.foot_clearance`). Prints one row per task: stability, E_v, mean executed
+:func:`dmpc.apps.train_reward.foot_clearance`). Prints one row per task: stability, E_v, mean executed
 clearance, and the reward model's own estimate on the chosen plans.
 """
 
@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 
 from dmpc import robots
-from dmpc.closed_loop import run_episodes
-from dmpc.planner import build_planner, load_task_checkpoint
-from dmpc.reward_models import foot_clearance
+from dmpc.apps.evaluate import run_episodes
+from dmpc.apps.planner import build_planner, load_task_checkpoint
+from dmpc.apps.train_reward import foot_clearance
 from dmpc.task import load_task
 
 TASKS = [("walk (rough)", "tasks/walk.yaml", ["+env.terrain=rough"]), ("foot lift", "tasks/foot_lift_rough.yaml", [])]

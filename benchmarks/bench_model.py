@@ -9,8 +9,8 @@ Latency is the wall time of one ``model(x_k, k)`` call under ``torch.inference_m
 10th percentile over ``--repeats`` calls after ``--warmup`` calls; CUDA calls are synchronized).
 The checkpoint size is that of a real ``save_checkpoint`` (raw + EMA weights, normalizer, JSON).
 
-``--quality`` trains each model with ``dmpc.train.train_on_windows`` on the scripted 2-D point mass
-(dmpc.toy.point_mass, H + 1 = 12, D = 6) for ``--steps`` steps, then reports the held-out x0 loss
+``--quality`` trains each model with ``dmpc.apps.train.train_on_windows`` on the scripted 2-D point mass
+(dmpc.robots.point_mass.dynamics, H + 1 = 12, D = 6) for ``--steps`` steps, then reports the held-out x0 loss
 and the dynamics residual ``|s_{t+1} - f(s_t, a_t)|`` of 256 DDPM samples (K = 10, EMA weights,
 first state imposed as the sampler does) -- 0 for real data.
 
@@ -29,8 +29,8 @@ from typing import Any
 
 import torch
 
-from dmpc.checkpoint import CheckpointMeta, resolve_device, save_checkpoint
 from dmpc.diffusion import DDPMScheduler, DenoiserWrapper, Normalizer
+from dmpc.io.checkpoint import CheckpointMeta, resolve_device, save_checkpoint
 from dmpc.layout import Field, Layout
 from dmpc.models import build_model, num_parameters
 
@@ -67,8 +67,8 @@ def checkpoint_mb(model: torch.nn.Module, horizon: int, dim: int) -> float:
 def quality(name: str, kwargs: dict[str, Any], steps: int, device: torch.device,
             seed: int = 0) -> tuple[float, float, float]:
     """(val x0 loss, mean dynamics residual of samples, train seconds) on the point-mass toy."""
-    from dmpc.toy.point_mass import PointMass, make_windows
-    from dmpc.train import TrainConfig, train_on_windows
+    from dmpc.apps.train import TrainConfig, train_on_windows
+    from dmpc.robots.point_mass.dynamics import PointMass, make_windows
 
     system = PointMass()
     gen = torch.Generator().manual_seed(seed)
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     kwargs = json.loads(args.kwargs)
     if args.quality:
         print(f"point-mass quality, {args.steps} steps, batch 128, device {device}, threads {torch.get_num_threads()}")
-        from dmpc.toy.point_mass import PointMass
+        from dmpc.robots.point_mass.dynamics import PointMass
 
         data = PointMass().generate_episodes(64, 64, torch.Generator().manual_seed(0))
         step = float((data[:, 1:, :4] - data[:, :-1, :4]).norm(dim=-1).mean())

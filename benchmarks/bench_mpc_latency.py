@@ -117,8 +117,8 @@ class GoalReward:
 def toy_setup(args: argparse.Namespace, device: torch.device) -> Setup:
     from dmpc.diffusion import MLPDenoiser, Normalizer, fit
     from dmpc.rewards.composite import CompositeReward
+    from dmpc.robots.point_mass.dynamics import DT, PointMass, generate_dataset, point_mass_layout
     from dmpc.sampler import DiffusionSampler
-    from dmpc.toy.point_mass import DT, PointMass, generate_dataset, point_mass_layout
 
     H, E, N = args.horizon, args.envs, args.candidates
     layout = point_mass_layout()
@@ -160,7 +160,7 @@ def toy_setup(args: argparse.Namespace, device: torch.device) -> Setup:
 
 # -- a checkpoint + task -----------------------------------------------------------------------------
 def checkpoint_setup(args: argparse.Namespace, device: torch.device) -> Setup:
-    from dmpc.checkpoint import check_layout, load_checkpoint
+    from dmpc.io.checkpoint import check_layout, load_checkpoint
     from dmpc.sampler import DiffusionSampler
     from dmpc.task import load_task, resolve_layout
 
@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     try:
-        from dmpc.checkpoint import resolve_device
+        from dmpc.io.checkpoint import resolve_device
 
         if args.threads > 0:
             torch.set_num_threads(args.threads)

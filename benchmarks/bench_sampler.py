@@ -25,8 +25,8 @@ import torch
 
 from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, MLPDenoiser, Normalizer, fit
 from dmpc.layout import Trajectory
+from dmpc.robots.point_mass import DT, generate_dataset, point_mass_layout
 from dmpc.sampler import DiffusionSampler
-from dmpc.toy import DT, generate_dataset, point_mass_layout
 
 H = 10
 

@@ -107,7 +107,7 @@ def load_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] = ()
 def resolve_layout(spec: TaskSpec) -> tuple[Layout, float]:
     """The layout and control period the task's terms bind to (the robot's; a checkpoint must match it)."""
     if spec.robot == "point_mass":
-        from dmpc.toy import point_mass
+        from dmpc.robots.point_mass import dynamics as point_mass
 
         return point_mass.point_mass_layout(), point_mass.DT
     from dmpc import robots

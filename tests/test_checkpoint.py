@@ -1,4 +1,4 @@
-"""Tests of dmpc.checkpoint: bit-exact round trips, the JSON record, refusals, layout checks."""
+"""Tests of dmpc.io.checkpoint: bit-exact round trips, the JSON record, refusals, layout checks."""
 
 from __future__ import annotations
 
@@ -12,9 +12,11 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-import dmpc.checkpoint as ckpt_mod
-import dmpc.train as train_mod
-from dmpc.checkpoint import (
+import dmpc.apps.train as train_mod
+import dmpc.io.checkpoint as ckpt_mod
+from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, MLPDenoiser, Normalizer
+from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import (
     CheckpointMeta,
     check_layout,
     checkpoint_paths,
@@ -22,8 +24,6 @@ from dmpc.checkpoint import (
     read_metadata,
     save_checkpoint,
 )
-from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, MLPDenoiser, Normalizer
-from dmpc.errors import DmpcError
 from dmpc.layout import Field, Layout
 from dmpc.models import build_model
 

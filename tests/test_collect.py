@@ -1,7 +1,7 @@
 """`dmpc collect` core: parallel collection, resume, interrupts and kills, refusals, the Go2 recipe.
 
 Most tests use a stand-in gymnasium env (a MuJoCo puck on two slide joints, written below as XML)
-through :class:`~dmpc.data.collect.GymRecipe`; the Go2 tests run the real robot and demonstrator.
+through :class:`~dmpc.apps.collect.GymRecipe`; the Go2 tests run the real robot and demonstrator.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from dmpc.data.collect import (
+from dmpc.apps.collect import (
     CollectOptions,
     Go2Recipe,
     GymRecipe,
@@ -27,8 +27,8 @@ from dmpc.data.collect import (
     collect,
     options_from_args,
 )
-from dmpc.data.dataset import Dataset
 from dmpc.errors import DmpcError
+from dmpc.io.dataset import Dataset
 from dmpc.layout import Field, Layout
 
 TESTS = Path(__file__).resolve().parent

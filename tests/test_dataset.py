@@ -9,8 +9,8 @@ import h5py
 import numpy as np
 import pytest
 
-from dmpc.data.dataset import Dataset, DatasetWriter, Episode, export_minari, first_difference
 from dmpc.errors import DmpcError
+from dmpc.io.dataset import Dataset, DatasetWriter, Episode, export_minari, first_difference
 from dmpc.layout import Field, Layout
 
 LAYOUT = Layout((Field("pos", 2), Field("vel", 2), Field("force", 2, "action", ("x", "y"))))

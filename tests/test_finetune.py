@@ -13,10 +13,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from dmpc import finetune as ft
-from dmpc.checkpoint import load_checkpoint
-from dmpc.errors import DmpcError
-from dmpc.finetune import (
+from dmpc.apps import finetune as ft
+from dmpc.apps.finetune import (
     STATE_FILE,
     FinetuneConfig,
     ReplayBuffer,
@@ -25,8 +23,10 @@ from dmpc.finetune import (
     finetune,
     reward_weights,
 )
+from dmpc.apps.train import TrainConfig, train_on_windows
+from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import load_checkpoint
 from dmpc.layout import Field, Layout
-from dmpc.train import TrainConfig, train_on_windows
 
 H = 4
 K = 3
@@ -214,7 +214,7 @@ def test_resume_after_an_interrupt_continues_the_saved_iteration(prior: Path, tm
 
 
 def test_layout_mismatch_refused(tmp_path: Path) -> None:
-    from dmpc.toy import point_mass_layout
+    from dmpc.robots.point_mass import point_mass_layout
 
     out = tmp_path / "pm"
     windows = torch.randn(40, H + 1, 6)
@@ -254,8 +254,8 @@ def test_cli_refusals_exit_2_one_line() -> None:
 
 
 def test_out_of_range_windows_are_left_out() -> None:
+    from dmpc.apps.finetune import WindowSet, windows_in_range
     from dmpc.diffusion.normalizer import Normalizer
-    from dmpc.finetune import WindowSet, windows_in_range
 
     rows = torch.zeros((6, 2))
     rows[3, 1] = 5.0  # 50 scales away in column 1 (scale 0.1)

@@ -424,8 +424,8 @@ def test_cache_skip_must_leave_a_step() -> None:
 
 # -- the point-mass env ------------------------------------------------------------------------------------
 def test_point_mass_env_matches_the_toy_dynamics() -> None:
-    from dmpc.toy.point_mass import DT, PointMass
-    from dmpc.toy.point_mass_env import GYM_ID, PointMassEnv
+    from dmpc.robots.point_mass.dynamics import DT, PointMass
+    from dmpc.robots.point_mass.env import GYM_ID, PointMassEnv
 
     env = gymnasium.make(GYM_ID, goal=[1.0, 0.0], max_steps=5)
     obs, info = env.reset(seed=0, options={"state": [0.5, -0.5, 0.1, 0.0]})
@@ -460,7 +460,7 @@ class ToyModel:
 def toy_model() -> ToyModel:
     """A small MLP denoiser fit to the scripted point-mass data (a few seconds on 1 CPU thread)."""
     from dmpc.diffusion import DDPMScheduler, DenoiserWrapper, MLPDenoiser, Normalizer, fit
-    from dmpc.toy.point_mass import generate_dataset, point_mass_layout
+    from dmpc.robots.point_mass.dynamics import generate_dataset, point_mass_layout
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny matmuls: one thread is fastest and immune to a busy machine
@@ -485,7 +485,7 @@ def toy_sampler(model: ToyModel, *, guidance: bool, scale: float = 100.0, n: int
     from dmpc.registry import BuildContext
     from dmpc.rewards.composite import CompositeReward
     from dmpc.rewards.field_target import FieldTargetL2
-    from dmpc.toy.point_mass import DT, point_mass_layout
+    from dmpc.robots.point_mass.dynamics import DT, point_mass_layout
 
     layout = point_mass_layout()
     ctx = BuildContext(layout=layout, horizon=H_TOY + 1, dt=DT)
@@ -496,7 +496,7 @@ def toy_sampler(model: ToyModel, *, guidance: bool, scale: float = 100.0, n: int
 
 def closed_loop(ctrl: MPCController, E: int = 16, ticks: int = 50) -> float:
     """Run E point-mass envs under ``ctrl``; mean distance to GOAL over the last 20 ticks."""
-    from dmpc.toy.point_mass_env import PointMassEnv
+    from dmpc.robots.point_mass.env import PointMassEnv
 
     envs = [PointMassEnv(goal=GOAL, max_steps=ticks) for _ in range(E)]
     starts = np.linspace(-0.8, 0.8, E)
@@ -515,7 +515,7 @@ def closed_loop(ctrl: MPCController, E: int = 16, ticks: int = 50) -> float:
 
 
 def test_closed_loop_guidance_pulls_the_point_mass_to_the_goal(toy_model: ToyModel) -> None:
-    from dmpc.toy.point_mass import point_mass_layout
+    from dmpc.robots.point_mass.dynamics import point_mass_layout
 
     def controller(guidance: bool) -> MPCController:
         return MPCController(toy_sampler(toy_model, guidance=guidance), point_mass_layout(), H_TOY, 3, 7,
@@ -532,7 +532,7 @@ def test_closed_loop_guidance_pulls_the_point_mass_to_the_goal(toy_model: ToyMod
 
 
 def test_real_sampler_warm_cold_and_realtime_agree(toy_model: ToyModel) -> None:
-    from dmpc.toy.point_mass import PointMass, point_mass_layout
+    from dmpc.robots.point_mass.dynamics import PointMass, point_mass_layout
 
     layout, system = point_mass_layout(), PointMass()
 

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from dmpc.errors import DmpcError
+from dmpc.io.video import VideoWriter, write_video
 from dmpc.robots.go2 import render
-from dmpc.video import VideoWriter, write_video
 
 XML = """
 <mujoco>
@@ -146,9 +146,9 @@ def test_video_formats(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     with VideoWriter(tmp_path / "b.mp4") as video, pytest.raises(DmpcError, match="size 10x10 differs"):
         video.append(frames[0])
         video.append(np.zeros((10, 10, 3), np.uint8))
-    import dmpc.video
+    import dmpc.io.video
 
-    monkeypatch.setattr(dmpc.video, "ffmpeg_available", lambda: False)
+    monkeypatch.setattr(dmpc.io.video, "ffmpeg_available", lambda: False)
     with pytest.warns(RuntimeWarning, match="no ffmpeg"):
         out = write_video(tmp_path / "c.mp4", frames, fps=10)
     assert out == tmp_path / "c.gif" and out.exists() and not (tmp_path / "c.mp4").exists()

@@ -11,14 +11,7 @@ import pytest
 import torch
 
 from dmpc import registry
-from dmpc.data.dataset import DatasetWriter, Episode
-from dmpc.diffusion.denoiser import DenoiserWrapper, MLPDenoiser
-from dmpc.diffusion.normalizer import Normalizer
-from dmpc.diffusion.schedulers import DDPMScheduler
-from dmpc.errors import DmpcError
-from dmpc.layout import Field, Layout, Trajectory
-from dmpc.registry import BuildContext
-from dmpc.reward_models import (
+from dmpc.apps.train_reward import (
     RewardModelConfig,
     fit_reward_model,
     foot_clearance,
@@ -26,6 +19,13 @@ from dmpc.reward_models import (
     save_reward_model,
     train_reward_model,
 )
+from dmpc.diffusion.denoiser import DenoiserWrapper, MLPDenoiser
+from dmpc.diffusion.normalizer import Normalizer
+from dmpc.diffusion.schedulers import DDPMScheduler
+from dmpc.errors import DmpcError
+from dmpc.io.dataset import DatasetWriter, Episode
+from dmpc.layout import Field, Layout, Trajectory
+from dmpc.registry import BuildContext
 from dmpc.rewards.composite import CompositeReward
 from dmpc.sampler import DiffusionSampler
 
@@ -189,8 +189,8 @@ def go2_like_dataset(path: Path, with_feet: bool = True) -> None:
 
 
 def test_labels_from_a_dataset_and_missing_label(tmp_path: Path) -> None:
-    from dmpc.data.dataset import Dataset
-    from dmpc.reward_models import window_labels
+    from dmpc.apps.train_reward import window_labels
+    from dmpc.io.dataset import Dataset
 
     go2_like_dataset(tmp_path / "d.h5")
     ds = Dataset(tmp_path / "d.h5")
@@ -237,7 +237,7 @@ def test_foot_clearance_hand_computed() -> None:
 
 
 def test_a_diffusion_checkpoint_is_not_a_reward_model(tmp_path: Path) -> None:
-    from dmpc.reward_models import read_reward_metadata
+    from dmpc.apps.train_reward import read_reward_metadata
 
     (tmp_path / "checkpoint.json").write_text('{"format": "dmpc-checkpoint", "format_version": 1}')
     (tmp_path / "checkpoint.safetensors").write_bytes(b"")

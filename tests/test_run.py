@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from dmpc.data.collect import collect
+from dmpc.apps.collect import collect
+from dmpc.apps.train import parse_train_config, train, train_on_windows
 from dmpc.layout import Field, Layout
-from dmpc.train import parse_train_config, train, train_on_windows
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -121,7 +121,7 @@ def test_shipped_checkpoint_runs_the_walk_task(tmp_path: Path) -> None:
 def test_a_shipped_checkpoint_is_found_by_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str,
                                                max_params: int) -> None:
     """`checkpoint=go2_walk_small` (the real-time prior) or `go2_walk_finetuned` resolve to dmpc/assets/."""
-    from dmpc.planner import ASSETS, checkpoint_path, load_task_checkpoint
+    from dmpc.apps.planner import ASSETS, checkpoint_path, load_task_checkpoint
     from dmpc.task import load_task
 
     monkeypatch.chdir(tmp_path)

@@ -13,8 +13,8 @@ from dmpc.constraints.base import ConstraintSet
 from dmpc.diffusion import DDIMScheduler, DDPMScheduler, Denoiser, DenoiserWrapper, MLPDenoiser, Normalizer, fit
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout, Trajectory
+from dmpc.robots.point_mass import DT, PointMass, generate_dataset, point_mass_layout
 from dmpc.sampler import DiffusionSampler, NonFinitePlanError, PlanResult
-from dmpc.toy import DT, PointMass, generate_dataset, point_mass_layout
 
 H = 10
 K = 10

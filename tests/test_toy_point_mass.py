@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from dmpc.errors import DmpcError
-from dmpc.toy import DT, PointMass, generate_dataset, make_windows, point_mass_layout
+from dmpc.robots.point_mass import DT, PointMass, generate_dataset, make_windows, point_mass_layout
 
 
 def test_layout() -> None:

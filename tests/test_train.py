@@ -1,4 +1,4 @@
-"""Tests of dmpc.train: config validation, a tiny run that learns, resumption after a kill."""
+"""Tests of dmpc.apps.train: config validation, a tiny run that learns, resumption after a kill."""
 
 from __future__ import annotations
 
@@ -12,11 +12,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from dmpc import train as train_mod
-from dmpc.checkpoint import load_checkpoint
-from dmpc.errors import DmpcError
-from dmpc.layout import Field, Layout
-from dmpc.train import (
+from dmpc.apps import train as train_mod
+from dmpc.apps.train import (
     STATE_FILE,
     TrainConfig,
     learning_rate,
@@ -25,6 +22,9 @@ from dmpc.train import (
     train,
     train_on_windows,
 )
+from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import load_checkpoint
+from dmpc.layout import Field, Layout
 
 LAYOUT = Layout((Field("pos", 2), Field("vel", 2), Field("act", 1, "action")))
 H = 7
@@ -242,7 +242,7 @@ def test_other_architectures_train(tmp_path: Path) -> None:
 
 
 def _write_dataset(path: Path, n_episodes: int = 6, length: int = 30, dt: float | None = 0.1) -> None:
-    from dmpc.data.dataset import DatasetWriter, Episode
+    from dmpc.io.dataset import DatasetWriter, Episode
 
     g = torch.Generator().manual_seed(1)
     env_config = {"control_dt": dt} if dt is not None else {}

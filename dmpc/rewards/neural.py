@@ -1,4 +1,4 @@
-"""Neural reward terms: a trained reward model f_phi(tau_k, k) as a task reward (see dmpc.reward_models)."""
+"""Neural reward terms: a trained reward model f_phi(tau_k, k) as a task reward (see dmpc.apps.train_reward)."""
 
 from __future__ import annotations
 
@@ -28,8 +28,8 @@ class NeuralReward:
 
     def __init__(self, ctx: BuildContext, *, checkpoint: str, target: float | None = None,
                  scale: float = 1.0) -> None:
-        from dmpc.checkpoint import layout_differences
-        from dmpc.reward_models import load_reward_model, resolve_reward_model_path
+        from dmpc.apps.train_reward import load_reward_model, resolve_reward_model_path
+        from dmpc.io.checkpoint import layout_differences
 
         t = self.name
         if not math.isfinite(scale):

@@ -20,7 +20,7 @@ Use
 ---
 ``FrameGrabber(model)`` renders ``grab(data)`` frames; :func:`grab_frame` is the one-shot form;
 :func:`render_episode` rolls a policy in an env and writes the video (MP4, or GIF by extension,
-see :mod:`dmpc.video`)::
+see :mod:`dmpc.io.video`)::
 
     env = Go2Env(); demo = Demonstrator(env.config); demo.reset(0)
     render_episode(env, demo.act, seconds=5, path="go2.mp4", reset_options={"command": [0.5, 0, 0]})
@@ -258,7 +258,7 @@ def render_episode(
     ``reset=False`` continues from the env's current state (then ``policy`` first sees ``obs=None``
     and ``info={}`` unless you roll it yourself).
     """
-    from dmpc.video import VideoWriter
+    from dmpc.io.video import VideoWriter
 
     if not (np.isfinite(seconds) and seconds > 0):
         raise DmpcError(f"render seconds: must be positive, got {seconds}")

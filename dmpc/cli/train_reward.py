@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 
 from dmpc.cli import command
-from dmpc.commands.flags import config_flags, config_values
+from dmpc.cli.flags import config_flags, config_values
 
 
 def _args(p: argparse.ArgumentParser) -> None:
-    from dmpc.reward_models import RewardModelConfig
+    from dmpc.apps.train_reward import RewardModelConfig
 
     config_flags(p, RewardModelConfig)
 
@@ -17,7 +17,7 @@ def _args(p: argparse.ArgumentParser) -> None:
 @command("train-reward", "train a neural reward model f(tau_k, k) on dataset labels (base height, energy, "
                          "foot clearance)", _args)
 def _train_reward(args: argparse.Namespace) -> int:
-    from dmpc.reward_models import RewardModelConfig, format_metrics, load_reward_model, train_reward_model
+    from dmpc.apps.train_reward import RewardModelConfig, format_metrics, load_reward_model, train_reward_model
 
     cfg = RewardModelConfig(**config_values(args, RewardModelConfig))
     path = train_reward_model(cfg)

@@ -2,7 +2,7 @@
 
 Use from Python::
 
-    from dmpc.data.collect import collect
+    from dmpc.apps.collect import collect
     result = collect("data/go2.h5", episodes=200, seconds=20, workers=2, seed=0)
 
 or from the CLI: ``dmpc collect --out data/go2.h5 -n 200 --seconds 20 -j 2``. dmpc/cli.py registers
@@ -16,7 +16,7 @@ How it works
   list for ``--episodes 200``. A spec fixes the env seed, the command (fixed, or a schedule of
   segments), the demonstrator parameters (base height, step height, gait frequency, action
   noise), an optional push and whether domain randomization is on.
-* A :class:`Recipe` turns a spec into an :class:`~dmpc.data.dataset.Episode`: build the env and the
+* A :class:`Recipe` turns a spec into an :class:`~dmpc.io.dataset.Episode`: build the env and the
   policy, :func:`rollout`, return the arrays. :class:`Go2Recipe` is the Go2 quadruped with its
   scripted demonstrator; :class:`GymRecipe` wraps any gymnasium env factory + policy factory +
   Layout.
@@ -32,7 +32,7 @@ How it works
   reader orders by spec index), the file is closed, then :class:`KeyboardInterrupt` is raised (the
   CLI exits 130). A second Ctrl-C interrupts at once. Workers ignore SIGINT (the collector decides)
   and die with the collector even when it is SIGKILLed (Linux ``PR_SET_PDEATHSIG``, plus a parent
-  check elsewhere). A SIGKILL at any moment leaves a readable file (see :mod:`dmpc.data.dataset`).
+  check elsewhere). A SIGKILL at any moment leaves a readable file (see :mod:`dmpc.io.dataset`).
 * **Errors.** An exception in an episode (a DmpcError from the demonstrator, a crash of a worker)
   stops the run the same way and is re-raised; what was finished stays in the file.
 * **Resume.** ``resume=True`` opens the existing file, deletes any half-written episode, checks that
@@ -68,8 +68,8 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 import pydantic
 
-from dmpc.data.dataset import Dataset, DatasetWriter, Episode, first_difference, to_jsonable
 from dmpc.errors import DmpcError, unknown
+from dmpc.io.dataset import Dataset, DatasetWriter, Episode, first_difference, to_jsonable
 from dmpc.layout import Layout
 
 Range = tuple[float, float]
@@ -535,7 +535,7 @@ class GymRecipe:
         return None
 
 
-RECIPES: dict[str, str] = {"go2": "dmpc.data.collect:Go2Recipe"}
+RECIPES: dict[str, str] = {"go2": "dmpc.apps.collect:Go2Recipe"}
 
 
 def get_recipe(robot: str) -> Recipe:
@@ -628,7 +628,7 @@ class _Pool:
         method = _start_method(opts.start_method)
         ctx = mp.get_context(method)
         if method == "forkserver":
-            ctx.set_forkserver_preload(["dmpc.data.collect", type(recipe).__module__])
+            ctx.set_forkserver_preload(["dmpc.apps.collect", type(recipe).__module__])
         self.workers: list[_Worker] = []
         try:
             for i in range(count):

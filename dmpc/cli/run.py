@@ -68,8 +68,8 @@ def _default_out(name: str, configured: str | None) -> Path:
 def run_one(task: Any, out: Path, overrides: list[str], *, live: bool = False, video: bool = False) -> Any:
     """Load the planner for ``task`` and run its episodes into ``out``; returns the EpisodeSummary."""
     from dmpc import robots
-    from dmpc.closed_loop import run_episodes
-    from dmpc.planner import build_planner, load_task_checkpoint
+    from dmpc.apps.evaluate import run_episodes
+    from dmpc.apps.planner import build_planner, load_task_checkpoint
 
     loaded = load_task_checkpoint(task, task.spec.planner.device)
     planner = build_planner(task, loaded)
@@ -84,7 +84,7 @@ def run_one(task: Any, out: Path, overrides: list[str], *, live: bool = False, v
         return robots.make(task.spec.robot, env_cfg)
 
     if live:
-        from dmpc.commands.live import LiveView
+        from dmpc.cli.live import LiveView
 
         with LiveView(task.spec.name, task.spec.run.episodes) as view:
             summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides, on_tick=view.update)

@@ -53,7 +53,7 @@ FOLDER_STEM = "checkpoint"
 _SUFFIXES = (".safetensors", ".json")
 
 
-# -- small helpers shared with dmpc.train ------------------------------------------------------
+# -- small helpers shared with dmpc.apps.train ------------------------------------------------------
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
     """'auto' -> cuda if available else cpu; otherwise the named device (checked to exist)."""
     if isinstance(device, torch.device):

@@ -13,8 +13,8 @@ from dmpc.cli import command
 
 
 def _args(p: argparse.ArgumentParser) -> None:
-    from dmpc.commands.flags import config_flags
-    from dmpc.finetune import FinetuneConfig
+    from dmpc.apps.finetune import FinetuneConfig
+    from dmpc.cli.flags import config_flags
 
     config_flags(p, FinetuneConfig, skip=("overrides",))
     p.add_argument("overrides", nargs="*", help="Hydra overrides of the task, key=value")
@@ -22,8 +22,8 @@ def _args(p: argparse.ArgumentParser) -> None:
 
 @command("finetune", "finetune the prior by reward-weighted denoising on planner rollouts (resumable)", _args)
 def _finetune(args: argparse.Namespace) -> int:
-    from dmpc.commands.flags import config_values
-    from dmpc.finetune import FinetuneConfig, finetune
+    from dmpc.apps.finetune import FinetuneConfig, finetune
+    from dmpc.cli.flags import config_values
 
     values = config_values(args, FinetuneConfig, skip=("overrides",))
     values["overrides"] = [*values.get("overrides", []), *args.overrides]

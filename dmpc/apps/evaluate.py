@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from dmpc.apps.planner import Planner
 from dmpc.layout import Trajectory
 from dmpc.mpc.runtime import MPCController
-from dmpc.planner import Planner
 from dmpc.task import Task
 
 STEP_COLUMNS = ("episode", "step", "time", "vx", "vy", "yaw_rate", "cmd_vx", "cmd_vy", "cmd_yaw", "base_height",

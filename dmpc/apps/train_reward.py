@@ -68,7 +68,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from safetensors.torch import save as st_save
 from torch import nn
 
-from dmpc.checkpoint import (
+from dmpc.assets import REWARD_MODELS
+from dmpc.diffusion.denoiser import SinusoidalEmbedding
+from dmpc.diffusion.normalizer import Normalizer
+from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler, scheduler_from_config
+from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import (
     CheckpointPaths,
     atomic_write_bytes,
     checkpoint_paths,
@@ -82,17 +87,13 @@ from dmpc.checkpoint import (
     strip_prefix,
     utc_now,
 )
-from dmpc.diffusion.denoiser import SinusoidalEmbedding
-from dmpc.diffusion.normalizer import Normalizer
-from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler, scheduler_from_config
-from dmpc.errors import DmpcError
 from dmpc.layout import Layout
 
 FORMAT = "dmpc-reward-model"
 FORMAT_VERSION = 1
 FILE_STEM = "reward_model"
 #: Where the shipped reward models live; a term's ``checkpoint: NAME`` falls back to ``SHIPPED_DIR / NAME``.
-SHIPPED_DIR = Path(__file__).resolve().parent / "assets" / "reward_models"
+SHIPPED_DIR = REWARD_MODELS
 
 LabelName = Literal["base_height", "mech_energy", "foot_clearance"]
 LABELS: dict[str, dict[str, Any]] = {
@@ -125,7 +126,7 @@ class RewardModelConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    dataset: str = Field(description="HDF5 episode file (dmpc.data.Dataset) with the label's source labels")
+    dataset: str = Field(description="HDF5 episode file (dmpc.io.dataset.Dataset) with the label's source labels")
     out: str = Field("runs/reward_model", description="output folder (reward_model.json + .safetensors)")
     label: str = Field("base_height", description="what to predict: " + ", ".join(LABELS))
     prior: str | None = Field(None, description="diffusion checkpoint whose K, beta schedule, horizon and "
@@ -278,7 +279,7 @@ class RewardModel(nn.Module):
 def window_labels(ds: Any, label: str, window: int, dt: float, index: np.ndarray | None = None) -> np.ndarray:
     """(N,) float64: the label of every window of ``window`` steps (or of the windows in ``index``).
 
-    ``ds`` is a :class:`dmpc.data.dataset.Dataset`; windows are in ``ds.window_index(window)`` order.
+    ``ds`` is a :class:`dmpc.io.dataset.Dataset`; windows are in ``ds.window_index(window)`` order.
     A label whose source labels the dataset lacks raises DmpcError naming it and the labels it can give.
     """
     if label not in LABELS:
@@ -475,7 +476,7 @@ def fit_reward_model(
     net_kwargs: dict[str, Any] | None = None,
     progress: bool = False,
 ) -> RewardTrainResult:
-    """Fit a reward model on windows (N, L, D) physical (or a :class:`dmpc.train.WindowData`) and labels (N,).
+    """Fit a reward model on windows (N, L, D) physical (or a :class:`dmpc.apps.train.WindowData`) and labels (N,).
 
     Whole episodes are held out when ``episode_ids`` (N,) is given (or the WindowData has them; else
     single windows). The normalizer is fitted on the steps of the training windows unless one is given
@@ -483,7 +484,7 @@ def fit_reward_model(
     ``val_max_windows`` held-out windows, evenly spread (on the training windows when ``val_fraction``
     is 0).
     """
-    from dmpc.train import WindowData, split_windows
+    from dmpc.apps.train import WindowData, split_windows
 
     data = windows if isinstance(windows, WindowData) else None
     if data is None:
@@ -665,9 +666,9 @@ def train_reward_model(cfg: RewardModelConfig) -> Path:
 
     Prints the held-out MAE / RMSE / R^2 when ``cfg.progress``.
     """
-    from dmpc.checkpoint import layout_differences
-    from dmpc.data.dataset import Dataset
-    from dmpc.train import WindowData, _dataset_dt
+    from dmpc.apps.train import WindowData, _dataset_dt
+    from dmpc.io.checkpoint import layout_differences
+    from dmpc.io.dataset import Dataset
 
     if not isinstance(cfg, RewardModelConfig):
         raise DmpcError("train_reward_model: cfg must be a RewardModelConfig")

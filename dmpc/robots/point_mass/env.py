@@ -1,6 +1,6 @@
 """A gymnasium env of the 2-D point mass, for closed-loop tests of the MPC runtime without MuJoCo.
 
-The dynamics are :class:`dmpc.toy.point_mass.PointMass` itself (same DT, drag, force limit), run in
+The dynamics are :class:`dmpc.robots.point_mass.dynamics.PointMass` itself (same DT, drag, force limit), run in
 float64. Observation and ``info["state"]`` are the layout's state vector [pos x, pos y, vel x,
 vel y] (``point_mass_layout()`` state columns, in order); the action is ``force`` (2,), clipped to
 the force limit by the dynamics.
@@ -25,7 +25,7 @@ from gymnasium import spaces
 
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout
-from dmpc.toy.point_mass import PointMass, point_mass_layout
+from dmpc.robots.point_mass.dynamics import PointMass, point_mass_layout
 
 GYM_ID = "dmpc/PointMass-v0"
 
@@ -107,4 +107,4 @@ class PointMassEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
 
 if GYM_ID not in gymnasium.registry:
-    gymnasium.register(id=GYM_ID, entry_point="dmpc.toy.point_mass_env:PointMassEnv")
+    gymnasium.register(id=GYM_ID, entry_point="dmpc.robots.point_mass.env:PointMassEnv")

@@ -14,14 +14,14 @@ from pathlib import Path
 
 import torch
 
-from dmpc.checkpoint import LoadedCheckpoint, check_layout, checkpoint_paths, load_checkpoint, resolve_device
+from dmpc.assets import ASSETS  # noqa: E402
 from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import LoadedCheckpoint, check_layout, checkpoint_paths, load_checkpoint, resolve_device
 from dmpc.layout import Layout
 from dmpc.sampler import DiffusionSampler
 from dmpc.task import Objective, Task, resolve_layout
 
-ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_CHECKPOINTS = {"go2": ASSETS / "go2_walk"}
 
 

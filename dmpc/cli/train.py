@@ -5,18 +5,18 @@ from __future__ import annotations
 import argparse
 
 from dmpc.cli import command
-from dmpc.commands.flags import config_flags, config_values
+from dmpc.cli.flags import config_flags, config_values
 
 
 def _args(p: argparse.ArgumentParser) -> None:
-    from dmpc.train import TrainConfig
+    from dmpc.apps.train import TrainConfig
 
     config_flags(p, TrainConfig)
 
 
 @command("train", "train the diffusion prior on a dataset (x0 loss, EMA, resumable)", _args)
 def _train(args: argparse.Namespace) -> int:
-    from dmpc.train import TrainConfig, parse_train_config, train
+    from dmpc.apps.train import TrainConfig, parse_train_config, train
 
     cfg = parse_train_config(config_values(args, TrainConfig), source="dmpc train")
     path = train(cfg)

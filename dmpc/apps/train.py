@@ -8,7 +8,7 @@ copy of the weights. ``train_on_windows(windows, layout, cfg)`` is the same loop
 
 Output folder ``cfg.out``::
 
-    checkpoint.json + checkpoint.safetensors   the loadable checkpoint (dmpc.checkpoint; EMA + raw weights)
+    checkpoint.json + checkpoint.safetensors   the loadable checkpoint (dmpc.io.checkpoint; EMA + raw weights)
     train_state.safetensors                    everything needed to resume (weights, EMA, normalizer,
                                                AdamW moments, RNG state, step, history; JSON in the header)
     train_log.jsonl                            one line per log_every steps: step, loss, lr, val_loss
@@ -42,7 +42,12 @@ from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError
 from safetensors.torch import save as st_save
 from torch import nn
 
-from dmpc.checkpoint import (
+from dmpc.diffusion.denoiser import DenoiserWrapper
+from dmpc.diffusion.normalizer import Normalizer
+from dmpc.diffusion.schedulers import DDPMScheduler
+from dmpc.diffusion.training import x0_loss
+from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import (
     FOLDER_STEM,
     CheckpointMeta,
     atomic_write_bytes,
@@ -55,11 +60,6 @@ from dmpc.checkpoint import (
     strip_prefix,
     utc_now,
 )
-from dmpc.diffusion.denoiser import DenoiserWrapper
-from dmpc.diffusion.normalizer import Normalizer
-from dmpc.diffusion.schedulers import DDPMScheduler
-from dmpc.diffusion.training import x0_loss
-from dmpc.errors import DmpcError
 from dmpc.layout import Layout
 from dmpc.models import build_model, model_arguments, model_names
 
@@ -77,7 +77,7 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
-    dataset: str | None = Field(None, description="HDF5 episode file (dmpc.data.Dataset); not used by "
+    dataset: str | None = Field(None, description="HDF5 episode file (dmpc.io.dataset.Dataset); not used by "
                                                   "train_on_windows")
     out: str = Field("runs/train", description="output folder (checkpoint, resumable state, log)")
     horizon: int = Field(11, ge=1, description="H: planned steps after the current one; windows are H + 1 steps")
@@ -255,7 +255,7 @@ def load_dataset_windows(path: str | Path, window: int, dt: float | None = None)
     p = Path(path)
     if not p.is_file():
         raise DmpcError(f"dataset: file not found: {path}")
-    from dmpc.data.dataset import Dataset  # imported late: train_on_windows works without it
+    from dmpc.io.dataset import Dataset  # imported late: train_on_windows works without it
 
     ds = Dataset(p)
     index = ds.window_index(window)  # (N, 2): episode position, start step

@@ -58,7 +58,12 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from safetensors.torch import save as st_save
 
-from dmpc.checkpoint import (
+from dmpc.diffusion.denoiser import DenoiserWrapper
+from dmpc.diffusion.normalizer import Normalizer
+from dmpc.diffusion.schedulers import DDPMScheduler
+from dmpc.diffusion.training import x0_loss
+from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import (
     FOLDER_STEM,
     CheckpointMeta,
     LoadedCheckpoint,
@@ -75,11 +80,6 @@ from dmpc.checkpoint import (
     strip_prefix,
     utc_now,
 )
-from dmpc.diffusion.denoiser import DenoiserWrapper
-from dmpc.diffusion.normalizer import Normalizer
-from dmpc.diffusion.schedulers import DDPMScheduler
-from dmpc.diffusion.training import x0_loss
-from dmpc.errors import DmpcError
 from dmpc.layout import Layout
 from dmpc.models import build_model, model_arguments, model_names
 
@@ -390,8 +390,8 @@ class ReplayBuffer:
 
 def dataset_windows(path: str, length: int, layout: Layout, spec: ReturnSpec) -> WindowSet:
     """Every window of the pretraining dataset, scored like the rollouts (a fall: the episode terminated)."""
-    from dmpc.checkpoint import layout_differences
-    from dmpc.data.dataset import Dataset
+    from dmpc.io.checkpoint import layout_differences
+    from dmpc.io.dataset import Dataset
 
     if not Path(path).is_file():
         raise DmpcError(f"dataset: file not found: {path}")
@@ -591,7 +591,7 @@ class _Finetune:
             self.planning_wrapper = DenoiserWrapper(self.ema, self.wrapper.normalizer)
 
     def _build_planner(self) -> Any:
-        from dmpc.planner import build_planner
+        from dmpc.apps.planner import build_planner
 
         loaded = LoadedCheckpoint(wrapper=self.planning_wrapper, layout=self.layout,
                                   scheduler_config=self.scheduler.to_config(), horizon=self.H, dt=self.dt, step=0,
@@ -652,7 +652,7 @@ class _Finetune:
         return windows_in_range(ws, self.wrapper.normalizer, self.cfg.max_normalized)
 
     def _train(self, windows: WindowSet, view: _View) -> float | None:
-        from dmpc.train import ema_update
+        from dmpc.apps.train import ema_update
 
         cfg, dev = self.cfg, self.device
         n_ds = int(round(cfg.mix_ratio * cfg.batch_size)) if self.data else 0
@@ -708,7 +708,7 @@ class _Finetune:
                 "created_utc": self.created_utc, "saved_utc": utc_now()}
 
     def save(self) -> None:
-        from dmpc.train import _optimizer_tensors
+        from dmpc.apps.train import _optimizer_tensors
 
         tensors = state_tensors(self.model, "model")
         if self.ema is not None:
@@ -731,7 +731,7 @@ class _Finetune:
         write_returns(self.out, self.history)
 
     def restore(self) -> None:
-        from dmpc.train import _load_optimizer
+        from dmpc.apps.train import _load_optimizer
 
         path = self.out / STATE_FILE
         tensors, doc = read_state_file(path, STATE_FORMAT, STATE_VERSION, "finetuning state")

@@ -1,0 +1,1 @@
+"""Applications built on the engine: collect, train, train-reward, finetune, evaluate, planner assembly."""
