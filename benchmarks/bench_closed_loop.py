@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from dmpc.cli.run import run_one
+from dmpc.apps.evaluate import run_one
 from dmpc.task import load_task
 
 REAR_CALVES = ("RR_calf", "RL_calf")
@@ -139,8 +139,8 @@ def main() -> None:
         elif "joint" in task_file:
             pen = data["reward_terms_executed"].get("rear_calf")
             extra = f"posture penalty {fmt(pen, '.4f')}"
-        line = (f"| {label} | {summary.stability:.0%} | {fmt(summary.velocity_error, '.1%')} | "
-                f"{fmt(summary.energy_per_meter, '.1f')} | {fmt(rear_calf_mean(data), '.3f')} | "
+        line = (f"| {label} | {summary.stability:.0%} | {fmt(summary.measure('velocity_error'), '.1%')} | "
+                f"{fmt(summary.measure('energy_per_meter'), '.1f')} | {fmt(rear_calf_mean(data), '.3f')} | "
                 f"{summary.violation_planned_max:.1e} | {summary.violation_executed_max:.1e} | "
                 f"{summary.plan_latency_ms_p50:.1f} / {summary.plan_latency_ms_p99:.1f} | {extra} |")
         print(line, flush=True)

@@ -5,7 +5,7 @@
 Each task runs its closed loop (lockstep MPC, the task's planner) on the Go2's rough terrain; from the
 simulator's privileged ``foot_pos`` / ``foot_contact`` the clearance of every swing foot above the stance
 feet is measured per step (the same definition as the ``foot_clearance`` reward-model label,
-:func:`dmpc.apps.train_reward.foot_clearance`). Prints one row per task: stability, E_v, mean executed
+:func:`dmpc.robots.go2.labels.swing_clearance`). Prints one row per task: stability, E_v, mean executed
 clearance, and the reward model's own estimate on the chosen plans.
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 from dmpc import robots
 from dmpc.apps.evaluate import run_episodes
 from dmpc.apps.planner import build_planner, load_task_checkpoint
-from dmpc.apps.train_reward import foot_clearance
+from dmpc.robots.go2.labels import swing_clearance as foot_clearance
 from dmpc.task import load_task
 
 TASKS = [("walk (rough)", "tasks/walk.yaml", ["+env.terrain=rough"]), ("foot lift", "tasks/foot_lift_rough.yaml", [])]
@@ -44,7 +44,7 @@ def run(task_file: str, overrides: list[str], episodes: int, seconds: float) -> 
         summary = run_episodes(task, planner, Path(out), env_factory=lambda cfg: robots.make(task.spec.robot, cfg),
                                overrides=ov, on_step=measure)
     lift = summary.reward_terms_planned.get("foot_lift", float("nan"))
-    return {"stability": summary.stability, "E_v": summary.velocity_error or float("nan"),
+    return {"stability": summary.stability, "E_v": summary.measure("velocity_error") or float("nan"),
             "clearance": float(np.mean(clear)), "model": lift}
 
 

@@ -29,8 +29,9 @@ from typing import Any
 
 import torch
 
+from dmpc.device import resolve_device
 from dmpc.diffusion import DDPMScheduler, DenoiserWrapper, Normalizer
-from dmpc.io.checkpoint import CheckpointMeta, resolve_device, save_checkpoint
+from dmpc.io.checkpoint import CheckpointMeta, save_checkpoint
 from dmpc.layout import Field, Layout
 from dmpc.models import build_model, num_parameters
 

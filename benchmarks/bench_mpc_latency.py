@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     try:
-        from dmpc.io.checkpoint import resolve_device
+        from dmpc.device import resolve_device
 
         if args.threads > 0:
             torch.set_num_threads(args.threads)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Iterable
+from typing import Any
 
 
 class DmpcError(Exception):
@@ -30,3 +31,25 @@ def unknown(what: str, name: str, choices: Iterable[str]) -> DmpcError:
     return DmpcError(
         f"unknown {what} '{name}'{did_you_mean(name, choices)}; valid: {', '.join(choices) or '(none)'}"
     )
+
+
+def validation_error(exc: Any, source: str = "", *, valid: Iterable[str] | None = None,
+                     prefix: str = "") -> DmpcError:
+    """The one-line DmpcError of a pydantic ``ValidationError``: ``source: key.path: message``.
+
+    ``prefix`` is put before the key path (the YAML section the model validates); for an unknown key
+    the message lists ``valid`` (default: the fields of the model that failed, when pydantic says).
+    The count of further errors is appended, so a user fixing one knows more will follow.
+    """
+    errors = exc.errors()
+    err = errors[0]
+    loc = ".".join(str(p) for p in err["loc"])
+    key = ".".join(p for p in (prefix, loc) if p)
+    msg = str(err["msg"]).removeprefix("Value error, ")
+    if err["type"] == "extra_forbidden":
+        names = list(valid) if valid is not None else []
+        msg = f"unknown key; valid: {', '.join(names)}" if names else "unknown key"
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    head = f"{source}: " if source else ""
+    where = f"{key}: " if key else ("" if source else "(top level): ")
+    return DmpcError(f"{head}{where}{msg}{more}")

@@ -106,15 +106,9 @@ def load_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] = ()
 
 def resolve_layout(spec: TaskSpec) -> tuple[Layout, float]:
     """The layout and control period the task's terms bind to (the robot's; a checkpoint must match it)."""
-    if spec.robot == "point_mass":
-        from dmpc.robots.point_mass import dynamics as point_mass
-
-        return point_mass.point_mass_layout(), point_mass.DT
     from dmpc import robots
 
     try:
-        layout = robots.layout(spec.robot)
-        dt = float(robots.config_class(spec.robot)().control_dt)
+        return robots.layout(spec.robot), robots.control_dt(spec.robot)
     except DmpcError as exc:
         raise DmpcError(f"robot: {exc}") from None
-    return layout, dt

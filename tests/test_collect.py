@@ -1,7 +1,7 @@
 """`dmpc collect` core: parallel collection, resume, interrupts and kills, refusals, the Go2 recipe.
 
 Most tests use a stand-in gymnasium env (a MuJoCo puck on two slide joints, written below as XML)
-through :class:`~dmpc.apps.collect.GymRecipe`; the Go2 tests run the real robot and demonstrator.
+through :class:`~dmpc.robots.recipes.ScriptedRecipe`; the Go2 tests run the real robot and demonstrator.
 """
 
 from __future__ import annotations
@@ -19,17 +19,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from dmpc.apps.collect import (
-    CollectOptions,
-    Go2Recipe,
-    GymRecipe,
-    add_collect_arguments,
-    collect,
-    options_from_args,
-)
+from dmpc.apps.collect import CollectOptions, collect
+from dmpc.cli.collect import add_collect_arguments, options_from_args
 from dmpc.errors import DmpcError
 from dmpc.io.dataset import Dataset
 from dmpc.layout import Field, Layout
+from dmpc.robots.go2.recipe import Go2Recipe
+from dmpc.robots.recipes import ScriptedRecipe as GymRecipe
 
 TESTS = Path(__file__).resolve().parent
 
@@ -176,13 +172,15 @@ def test_bad_input(tmp_path: Path) -> None:
     path = tmp_path / "puck.h5"
     with pytest.raises(DmpcError, match="'episodes': must be a positive integer, got 0"):
         run(path, 0)
-    with pytest.raises(DmpcError, match="'vx': inverted range"):
-        run(path, 1, vx=(1.0, -1.0))
+    with pytest.raises(DmpcError, match="'vx': inverted range"):  # a knob of the Go2 recipe
+        collect(path, 1, vx=(1.0, -1.0), progress=False)
+    with pytest.raises(DmpcError, match="'vx': unknown; valid: .*workers"):  # the puck recipe has none
+        run(path, 1, vx=(0.0, 1.0))
     with pytest.raises(DmpcError, match="'seconds'"):
         run(path, 1, seconds=-1.0)
     with pytest.raises(DmpcError, match="'colour': unknown"):
         run(path, 1, colour="red")
-    with pytest.raises(DmpcError, match="unknown collect robot 'go3'"):
+    with pytest.raises(DmpcError, match="unknown robot 'go3'"):
         collect(path, 1, robot="go3", progress=False)
     assert not path.exists()
     run(path, 1, seed=1)

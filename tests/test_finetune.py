@@ -254,12 +254,14 @@ def test_cli_refusals_exit_2_one_line() -> None:
 
 
 def test_out_of_range_windows_are_left_out() -> None:
-    from dmpc.apps.finetune import WindowSet, windows_in_range
+    from dmpc.apps.finetune import windows_in_range
     from dmpc.diffusion.normalizer import Normalizer
+    from dmpc.io.windows import WindowSet
 
     rows = torch.zeros((6, 2))
     rows[3, 1] = 5.0  # 50 scales away in column 1 (scale 0.1)
-    ws = WindowSet(rows, torch.tensor([0, 1, 2, 3, 4]), torch.zeros(5, dtype=torch.bool), torch.arange(5.0), 2)
+    ws = WindowSet(rows, torch.tensor([0, 1, 2, 3, 4]), 2, returns=torch.arange(5.0),
+                   fell=torch.zeros(5, dtype=torch.bool))
     norm = Normalizer(torch.zeros(2), torch.tensor([1.0, 0.1]))
     kept = windows_in_range(ws, norm, 20.0)
     assert kept.starts.tolist() == [0, 1, 4] and kept.returns.tolist() == [0.0, 1.0, 4.0]  # 2, 3 hold row 3
@@ -275,8 +277,9 @@ def test_several_datasets_share_the_dataset_part_of_each_minibatch(prior: Path, 
 
     def fake_windows(path: str, length: int, *_: Any) -> ft.WindowSet:
         rows = torch.full((30, dim), marks[path])
-        return ft.WindowSet(rows, torch.arange(30 - length + 1), torch.zeros(30 - length + 1, dtype=torch.bool),
-                            torch.zeros(30 - length + 1), length)
+        n = 30 - length + 1
+        return ft.WindowSet(rows, torch.arange(n), length, returns=torch.zeros(n),
+                            fell=torch.zeros(n, dtype=torch.bool))
 
     seen: list[torch.Tensor] = []
     real_loss = ft.x0_loss

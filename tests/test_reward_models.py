@@ -11,22 +11,17 @@ import pytest
 import torch
 
 from dmpc import registry
-from dmpc.apps.train_reward import (
-    RewardModelConfig,
-    fit_reward_model,
-    foot_clearance,
-    load_reward_model,
-    save_reward_model,
-    train_reward_model,
-)
+from dmpc.apps.train_reward import RewardModelConfig, fit_reward_model, train_reward_model
 from dmpc.diffusion.denoiser import DenoiserWrapper, MLPDenoiser
 from dmpc.diffusion.normalizer import Normalizer
 from dmpc.diffusion.schedulers import DDPMScheduler
 from dmpc.errors import DmpcError
 from dmpc.io.dataset import DatasetWriter, Episode
+from dmpc.io.reward_model import load_reward_model, save_reward_model
 from dmpc.layout import Field, Layout, Trajectory
 from dmpc.registry import BuildContext
 from dmpc.rewards.composite import CompositeReward
+from dmpc.robots.go2.labels import swing_clearance as foot_clearance
 from dmpc.sampler import DiffusionSampler
 
 LAYOUT = Layout((Field("pos", 2, "state", ("x", "y")), Field("vel", 2, "state", ("x", "y")),
@@ -163,8 +158,9 @@ def test_layout_horizon_and_dt_mismatch_refused(fitted: tuple[Path, dict]) -> No
 
 
 def test_unknown_label_refused() -> None:
+    """The label is the dataset robot's (here the default, the Go2), checked before the dataset is read."""
     with pytest.raises(DmpcError) as info:
-        RewardModelConfig(dataset="x.h5", label="height")
+        train_reward_model(RewardModelConfig(dataset="x.h5", label="height"))
     msg = str(info.value)
     assert "label" in msg and "'height'" in msg and "base_height, foot_clearance, mech_energy" in msg
     with pytest.raises(DmpcError, match="btach_size: unknown key"):
@@ -189,15 +185,15 @@ def go2_like_dataset(path: Path, with_feet: bool = True) -> None:
 
 
 def test_labels_from_a_dataset_and_missing_label(tmp_path: Path) -> None:
-    from dmpc.apps.train_reward import window_labels
+    from dmpc.apps.train_reward import robot_labels, window_labels
     from dmpc.io.dataset import Dataset
 
     go2_like_dataset(tmp_path / "d.h5")
     ds = Dataset(tmp_path / "d.h5")
-    bh = window_labels(ds, "base_height", L, DT)
+    bh = window_labels(ds, robot_labels("go2"), "base_height", L, DT)
     # window starting at step s of episode e: mean of 0.2 + 0.01 (s .. s+5) + 0.05 e
     assert bh[0] == pytest.approx(0.2 + 0.01 * 2.5) and bh[7] == pytest.approx(0.2 + 0.01 * 2.5 + 0.05)
-    en = window_labels(ds, "mech_energy", L, DT)
+    en = window_labels(ds, robot_labels("go2"), "mech_energy", L, DT)
     # minus sum of mech_power at time points s+1 .. s+6 (the power the window's actions produce) times dt
     assert en[0] == pytest.approx(-(1 + 2 + 3 + 4 + 5 + 6) * DT) and en[1] == pytest.approx(-(2 + 7) * 3 * DT)
     go2_like_dataset(tmp_path / "nofeet.h5", with_feet=False)
@@ -237,7 +233,7 @@ def test_foot_clearance_hand_computed() -> None:
 
 
 def test_a_diffusion_checkpoint_is_not_a_reward_model(tmp_path: Path) -> None:
-    from dmpc.apps.train_reward import read_reward_metadata
+    from dmpc.io.reward_model import read_reward_metadata
 
     (tmp_path / "checkpoint.json").write_text('{"format": "dmpc-checkpoint", "format_version": 1}')
     (tmp_path / "checkpoint.safetensors").write_bytes(b"")

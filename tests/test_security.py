@@ -134,7 +134,7 @@ def test_a_sweep_never_hands_the_task_file_to_hydra(tasks: Path) -> None:
     refuses it into error.txt, and the callback never runs."""
     import json
 
-    from dmpc.cli.run import _launch_hydra
+    from dmpc.apps.sweep import launch as _launch_hydra
 
     path, pwned = _hostile(tasks, HYDRA_VECTORS["callbacks"])
     sweep = tasks.parent / "sweep"

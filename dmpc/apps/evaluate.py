@@ -1,21 +1,22 @@
-"""Closed-loop episodes: the MPC controller drives E robot envs; every step is recorded and scored.
+"""Closed-loop evaluation, what `dmpc run` does: the MPC controller drives robot envs; every step is scored.
 
-    result = run_episodes(task, planner, out_dir)     # -> EpisodeSummary (also summary.json)
+    summary = run_one(task, out_dir)                        # load the planner, run, write the results
+    summary = run_episodes(task, planner, out_dir)          # the same with a planner already built
 
-Per batch of E = ``run.num_envs`` envs, one episode each, all planned in one batched call. An env
-that falls stops being stepped (its last state keeps being fed so the batch stays rectangular).
-Written to ``out_dir``: ``steps.csv`` (one row per env step, appended and flushed per batch, so a
-killed run keeps every finished batch) and ``summary.json``.
+Per batch of E = ``run.num_envs`` envs, one episode each, all planned in one batched call (the
+rollout loop of :mod:`dmpc.apps.rollout`). Written to ``out_dir``: ``steps.csv`` (one row per env
+step, appended per batch, so a killed run keeps every finished batch) and ``summary.json``.
 
-Measures (over the recorded steps of all episodes):
+Measures, over the recorded steps of all episodes:
 - stability: fraction of episodes that reach the end without a fall;
-- E_v = mean_t ||v_xy - v_cmd,xy|| / ||v_cmd,xy|| over steps whose planar command is non-zero;
-- energy per meter: sum_t mech_power dt / horizontal distance travelled;
-- each reward term's mean on the planned (best) trajectories and on executed windows;
+- the robot's own measures (its entry's ``metrics``: for the Go2 E_v, energy per metre, power);
+- each reward term's mean on the planned (best) trajectories and on executed windows of L = H + 1
+  steps (the states the controller saw and the actions it sent);
 - constraint violation (max) of the planned trajectories and of the executed windows;
 - plan latency p50 / p99 (all plans, and the warm-started ones: the steady state); the control
-  rate the planner sustains in real time at its p99 latency (see :func:`sustained_rate`), and the
-  wall-clock rate of the simulated loop.
+  rate the planner sustains in real time at its p99 latency (:func:`sustained_rate`), and the
+  wall-clock rate of the simulated loop;
+- the mean of every element of the layout's ``q`` field, when it has one (joint means).
 """
 
 from __future__ import annotations
@@ -31,26 +32,28 @@ from typing import Any
 import numpy as np
 import torch
 
-from dmpc.apps.planner import Planner
+from dmpc import robots
+from dmpc.apps.planner import Planner, build_planner, load_task_checkpoint
+from dmpc.apps.rollout import rollout
+from dmpc.errors import DmpcError
+from dmpc.io.files import atomic_write_text, disk_errors, ensure_dir
 from dmpc.layout import Trajectory
 from dmpc.mpc.runtime import MPCController
 from dmpc.task import Task
 
-STEP_COLUMNS = ("episode", "step", "time", "vx", "vy", "yaw_rate", "cmd_vx", "cmd_vy", "cmd_yaw", "base_height",
-                "mech_power", "base_x", "base_y", "fallen")
+STEP_COLUMNS_HEAD = ("episode", "step", "time")
 
 
 @dataclass
 class EpisodeSummary:
+    """What a run measured; ``measures`` are the robot's own (flattened into summary.json)."""
+
     task: str
     episodes: int
     seconds: float
     stability: float
     falls: int
-    velocity_error: float | None
-    energy_per_meter: float | None
-    mean_power: float
-    distance: float
+    measures: dict[str, float | None]
     reward_terms_planned: dict[str, float]
     reward_terms_executed: dict[str, float]
     violation_planned_max: float
@@ -68,24 +71,190 @@ class EpisodeSummary:
     joint_means: dict[str, float] = field(default_factory=dict)
     overrides: list[str] = field(default_factory=list)
 
+    def measure(self, name: str) -> float | None:
+        """A robot measure by name (None when the robot does not measure it)."""
+        return self.measures.get(name)
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        measures = data.pop("measures")
+        head = {k: data.pop(k) for k in ("task", "episodes", "seconds", "stability", "falls")}
+        return {**head, **measures, **data}
+
     def to_json(self) -> str:
-        return json.dumps(asdict(self), indent=2, allow_nan=False, default=float)
+        return json.dumps(self.to_dict(), indent=2, allow_nan=False, default=float)
 
 
-def _state_from(obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-    """The planner's state: the robot's state vector as the controller would see it."""
-    state = info.get("observed_state")
-    return np.asarray(state if state is not None else info["state"], dtype=np.float64)
+class _NoMetrics:
+    """For a robot whose entry gives no metrics: no extra columns or measures."""
+
+    columns: tuple[str, ...] = ()
+    labels: dict[str, tuple[str, str]] = {}
+
+    def start(self, key: int, info: dict[str, Any]) -> None:
+        return None
+
+    def step(self, key: int, info: dict[str, Any]) -> list[Any]:
+        return []
+
+    def summary(self) -> dict[str, float | None]:
+        return {}
 
 
-class _Recorder:
-    """Accumulates per-env rows of (state, action) and step measurements for one batch."""
+def robot_metrics(robot: str, dt: float) -> Any:
+    """The robot's metrics accumulator (its entry's ``metrics``), or one that measures nothing."""
+    ref = robots.get(robot).metrics
+    return _NoMetrics() if ref is None else robots.resolve(ref, f"robot '{robot}' metrics")(dt)
 
-    def __init__(self, n: int) -> None:
-        self.rows: list[list[np.ndarray]] = [[] for _ in range(n)]
-        self.power: list[list[float]] = [[] for _ in range(n)]
-        self.vel_err: list[float] = []
-        self.csv_rows: list[list[Any]] = []
+
+class MPCPolicy:
+    """The MPC controller as a rollout policy: one batched plan for the E envs, actions as float64.
+
+    ``before_act(t)`` runs before tick t's action (a weight schedule), ``after_act(controller)``
+    after it (scoring a new plan).
+    """
+
+    def __init__(self, controller: MPCController, device: torch.device, *,
+                 before_act: Callable[[int], None] | None = None,
+                 after_act: Callable[[MPCController], None] | None = None) -> None:
+        self.controller, self.device = controller, device
+        self.before_act, self.after_act = before_act, after_act
+        self.tick = 0
+
+    def _tensor(self, states: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(states, dtype=torch.float32, device=self.device)
+
+    def reset(self, states: np.ndarray, observations: list[Any], infos: list[dict[str, Any]]) -> None:
+        self.tick = 0
+        self.controller.reset(self._tensor(states))
+
+    def act(self, states: np.ndarray, observations: list[Any], infos: list[dict[str, Any]]) -> np.ndarray:
+        if self.before_act is not None:
+            self.before_act(self.tick)
+        action = self.controller.act(self._tensor(states))
+        if self.after_act is not None:
+            self.after_act(self.controller)
+        self.tick += 1
+        return action.detach().cpu().numpy().astype(np.float64)
+
+
+class _Scores:
+    """Planned and executed per-term rewards and constraint violations of a run."""
+
+    def __init__(self, objective: Any) -> None:
+        self.objective = objective
+        self.planned: dict[str, list[float]] = {}
+        self.executed: dict[str, list[float]] = {}
+        self.viol_planned: list[float] = []
+        self.viol_executed: list[float] = []
+        self._last: Any = None
+
+    def plan(self, controller: MPCController) -> None:
+        """Record the active plan's per-term rewards and violation, once per new plan."""
+        result, plan = controller.last_result, controller.last_plan
+        if result is None or plan is None or result is self._last:
+            return
+        self._last = result
+        for name, value in getattr(result, "reward_terms", {}).items():
+            self.planned.setdefault(name, []).extend(value.detach().float().cpu().tolist())
+        if self.objective.constraints is not None:
+            self.viol_planned.append(float(self.objective.constraints.violation(plan).max()))
+
+    def executed_windows(self, rows: list[np.ndarray], layout: Any, dt: float, H: int) -> None:
+        """Score executed windows of H+1 steps (stride H+1) with the task's reward and constraints."""
+        windows = [arr[s:s + H + 1] for arr in rows for s in range(0, len(arr) - H, H + 1)]
+        if not windows:
+            return
+        tau = torch.as_tensor(np.stack(windows), dtype=torch.float32)
+        out = self.objective.reward(Trajectory(tau, layout, dt))
+        for name, value in out.terms.items():
+            self.executed.setdefault(name, []).extend(value.detach().float().tolist())
+        if self.objective.constraints is not None:
+            self.viol_executed.append(float(self.objective.constraints.violation(tau).max()))
+
+
+def _weight_schedule(task: Task, reward: Any, controller: MPCController, dt: float) -> Callable[[int], None] | None:
+    """The per-tick hook that applies ``run.weight_schedule`` (a change makes the next plan cold)."""
+    run = task.spec.run
+    if not run.weight_schedule:
+        return None
+    base = dict(reward.weights)
+    state = {"weights": {**base, **run.weights_at(0.0)}}
+    reward.set_weights(state["weights"])
+
+    def hook(tick: int) -> None:
+        now = {**base, **run.weights_at(tick * dt)}
+        if now != state["weights"]:
+            state["weights"] = now
+            reward.set_weights(now)
+            controller.request_refresh()
+
+    return hook
+
+
+class _Run:
+    """What a run accumulates over its batches of envs."""
+
+    def __init__(self, task: Task, planner: Planner) -> None:
+        self.task, self.planner = task, planner
+        layout = planner.layout
+        self.metrics = robot_metrics(task.spec.robot, planner.dt)
+        self.scores = _Scores(planner.objective)
+        self.q_cols = layout.index("q") if "q" in layout.names else []
+        self.q_names = list(layout.field("q").elements or []) if self.q_cols else []
+        self.q_sum, self.q_count = np.zeros(len(self.q_cols)), 0
+        self.falls = self.episodes = self.ticks = 0
+        self.loop_time = 0.0
+        self.stats: list[dict[str, Any]] = []
+        self.steps = int(round(task.spec.run.seconds / planner.dt))
+
+    def batch(self, first: int, envs: list[Any], csv_rows: list[list[Any]],
+              on_tick: Callable[[dict[str, Any]], None] | None,
+              on_step: Callable[[int, int, dict[str, Any]], None] | None) -> None:
+        """One batch: episodes ``first .. first + len(envs) - 1``, planned together."""
+        spec, planner, dt = self.task.spec, self.planner, self.planner.dt
+        n = len(envs)
+        alive = [True] * n
+        controller = MPCController.from_spec(planner.sampler, planner.layout, spec.planner, mode="lockstep",
+                                             seed=spec.seed + first)
+
+        def step_hook(i: int, step: int, info: dict[str, Any], terminated: bool, truncated: bool) -> None:
+            if on_step is not None:
+                on_step(first + i, step, info)
+            values = self.metrics.step(first + i, info)
+            if self.q_cols:
+                self.q_sum += np.asarray(info.get("observed_state", info["state"]), dtype=np.float64)[self.q_cols]
+                self.q_count += 1
+            csv_rows.append([first + i, step, round((step + 1) * dt, 4), *values, int(bool(terminated))])
+            alive[i] = alive[i] and not (terminated or truncated)
+
+        def tick_hook(step: int) -> None:
+            if on_tick is not None:
+                on_tick({"episode": first, "step": step, "steps": self.steps, "alive": sum(alive),
+                         "stats": controller.stats(),
+                         "terms": {k: float(np.mean(v[-50:])) for k, v in self.scores.planned.items()}})
+
+        reward = planner.objective.reward
+        base_weights = dict(reward.weights) if spec.run.weight_schedule else {}
+        policy = MPCPolicy(controller, planner.device,
+                           before_act=_weight_schedule(self.task, reward, controller, dt), after_act=self.scores.plan)
+        t0 = time.perf_counter()
+        try:
+            out = rollout(envs, policy, self.steps, seeds=[spec.seed * 10_007 + first + i for i in range(n)],
+                          state_dim=planner.layout.state_dim,
+                          on_start=lambda i, info: self.metrics.start(first + i, info),
+                          on_step=step_hook, on_tick=tick_hook)
+            self.loop_time += time.perf_counter() - t0
+            self.ticks += out.ticks
+            self.stats.append(controller.stats())
+        finally:
+            controller.close()
+            if base_weights:
+                reward.set_weights(base_weights)
+        self.falls += out.falls
+        self.episodes += n
+        self.scores.executed_windows([ep.rows("seen", "actions") for ep in out.episodes], planner.layout, dt,
+                                     planner.horizon)
 
 
 def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Callable[[dict[str, Any]], Any],
@@ -98,177 +267,56 @@ def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Ca
     after every env step with the env's info dict (for measurements the summary does not make).
     """
     spec, run = task.spec, task.spec.run
-    out_dir.mkdir(parents=True, exist_ok=True)
-    layout, dt, H = planner.layout, planner.dt, planner.horizon
-    objective = planner.objective
-    planned_terms: dict[str, list[float]] = {}
-    executed_terms: dict[str, list[float]] = {}
-    viol_planned: list[float] = []
-    viol_exec: list[float] = []
-    q_cols = layout.index("q") if "q" in layout.names else []
-    q_names = list(layout.field("q").elements or []) if q_cols else []
-    q_sum = np.zeros(len(q_cols))
-    q_count = 0
-    falls = episodes_done = 0
-    total_energy = total_distance = 0.0
-    power_all: list[float] = []
-    vel_err: list[float] = []
-    ticks = 0
-    loop_time = 0.0
-    stats_all: list[dict[str, Any]] = []
-    steps_per_episode = int(round(run.seconds / dt))
-
+    ensure_dir(out_dir)
+    state = _Run(task, planner)
     csv_path = out_dir / "steps.csv"
-    with csv_path.open("w", newline="") as fh:
-        csv.writer(fh).writerow(STEP_COLUMNS)
-
-    reward = objective.reward
-    base_weights = dict(reward.weights) if run.weight_schedule else {}
-    ep_index = 0
-    while ep_index < run.episodes:
-        n = min(run.num_envs, run.episodes - ep_index)
-        envs = [env_factory(spec.env) for _ in range(n)]
-        states, positions = [], []
-        for i, env in enumerate(envs):
-            obs, info = env.reset(seed=spec.seed * 10_007 + ep_index + i)
-            states.append(_state_from(obs, info))
-            positions.append(np.asarray(info["base_pos"][:2], dtype=np.float64))
-        alive = np.ones(n, dtype=bool)
-        last_scored: Any = None
-        rec = _Recorder(n)
-        controller = MPCController.from_spec(planner.sampler, layout, spec.planner, mode="lockstep",
-                                             seed=spec.seed + ep_index)
-        state_t = torch.as_tensor(np.stack(states), dtype=torch.float32, device=planner.device)
-        weights = {**base_weights, **run.weights_at(0.0)}
-        if weights:
-            reward.set_weights(weights)
+    with disk_errors(csv_path), csv_path.open("w", newline="") as fh:
+        csv.writer(fh).writerow((*STEP_COLUMNS_HEAD, *state.metrics.columns, "fallen"))
+    first = 0
+    while first < run.episodes:
+        envs = [env_factory(spec.env) for _ in range(min(run.num_envs, run.episodes - first))]
+        rows: list[list[Any]] = []
         try:
-            controller.reset(state_t)
-            t0 = time.perf_counter()
-            for step in range(steps_per_episode):
-                if run.weight_schedule:  # a changed objective makes the cached plan stale: plan cold next
-                    now = {**base_weights, **run.weights_at(step * dt)}
-                    if now != weights:
-                        weights = now
-                        reward.set_weights(weights)
-                        controller.request_refresh()
-                state_t = torch.as_tensor(np.stack(states), dtype=torch.float32, device=planner.device)
-                action = controller.act(state_t)
-                if controller.last_result is not last_scored:
-                    last_scored = controller.last_result
-                    _score_plan(controller, objective, planned_terms, viol_planned)
-                act_np = action.detach().cpu().numpy().astype(np.float64)
-                for i, env in enumerate(envs):
-                    if not alive[i]:
-                        continue
-                    rec.rows[i].append(np.concatenate([states[i], act_np[i]]))
-                    obs, _, terminated, truncated, info = env.step(act_np[i])
-                    if on_step is not None:
-                        on_step(ep_index + i, step, info)
-                    states[i] = _state_from(obs, info)
-                    v, c = np.asarray(info["base_lin_vel"]), np.asarray(info["command"])
-                    cmd_norm = float(np.linalg.norm(c[:2]))
-                    if cmd_norm > 1e-6:
-                        vel_err.append(float(np.linalg.norm(v[:2] - c[:2]) / cmd_norm))
-                    power_all.append(float(info["mech_power"]))
-                    total_energy += float(info["mech_power"]) * dt
-                    pos = np.asarray(info["base_pos"][:2], dtype=np.float64)
-                    total_distance += float(np.linalg.norm(pos - positions[i]))
-                    positions[i] = pos
-                    if q_cols:
-                        q_sum += states[i][q_cols]
-                        q_count += 1
-                    rec.csv_rows.append([ep_index + i, step, round((step + 1) * dt, 4), *np.round(v, 4),
-                                         *np.round(c, 4), round(float(info["base_height"]), 4),
-                                         round(float(info["mech_power"]), 3), round(float(pos[0]), 4),
-                                         round(float(pos[1]), 4), int(bool(terminated))])
-                    if terminated:
-                        alive[i] = False
-                        falls += 1
-                    elif truncated:
-                        alive[i] = False
-                ticks += 1
-                if on_tick is not None:
-                    on_tick({"episode": ep_index, "step": step, "steps": steps_per_episode,
-                             "alive": int(alive.sum()), "stats": controller.stats(),
-                             "terms": {k: float(np.mean(v[-50:])) for k, v in planned_terms.items()}})
-                if not alive.any():
-                    break
-            loop_time += time.perf_counter() - t0
-            stats_all.append(controller.stats())
+            state.batch(first, envs, rows, on_tick, on_step)
         finally:
-            controller.close()
             for env in envs:
                 env.close()
-            if base_weights:
-                reward.set_weights(base_weights)
-        _score_executed(rec, objective, layout, dt, H, executed_terms, viol_exec)
-        with csv_path.open("a", newline="") as fh:
-            csv.writer(fh).writerows(rec.csv_rows)
-        episodes_done += n
-        ep_index += n
+        with disk_errors(csv_path), csv_path.open("a", newline="") as fh:
+            csv.writer(fh).writerows(rows)
+        first += len(envs)
+    summary = _summarize(state)
+    summary.overrides = list(overrides or [])
+    atomic_write_text(out_dir / "summary.json", summary.to_json())
+    return summary
 
+
+def _summarize(run: _Run) -> EpisodeSummary:
+    spec, scores, stats_all = run.task.spec, run.scores, run.stats
+    falls, episodes, H, dt = run.falls, run.episodes, run.planner.horizon, run.planner.dt
     latencies = [x for s in stats_all for x in s.get("latency_ms", [])]
     p50 = float(np.percentile(latencies, 50)) if latencies else 0.0
     p99 = float(np.percentile(latencies, 99)) if latencies else 0.0
     warm = [x for s in stats_all for x, cold in zip(s.get("latency_ms", []), s.get("latency_cold", []), strict=True)
             if not cold]
-    planner_rate = sustained_rate(H, spec.planner.replan_margin, dt, p99 / 1000.0)
-    summary = EpisodeSummary(
-        task=spec.name, episodes=episodes_done, seconds=run.seconds,
-        stability=1.0 - falls / max(episodes_done, 1), falls=falls,
-        velocity_error=float(np.mean(vel_err)) if vel_err else None,
-        energy_per_meter=total_energy / total_distance if total_distance > 1e-3 else None,
-        mean_power=float(np.mean(power_all)) if power_all else 0.0, distance=total_distance,
-        reward_terms_planned={k: float(np.mean(v)) for k, v in planned_terms.items()},
-        reward_terms_executed={k: float(np.mean(v)) for k, v in executed_terms.items()},
-        violation_planned_max=float(max(viol_planned, default=0.0)),
-        violation_executed_max=float(max(viol_exec, default=0.0)),
+    return EpisodeSummary(
+        task=spec.name, episodes=episodes, seconds=spec.run.seconds,
+        stability=1.0 - falls / max(episodes, 1), falls=falls, measures=run.metrics.summary(),
+        reward_terms_planned={k: float(np.mean(v)) for k, v in scores.planned.items()},
+        reward_terms_executed={k: float(np.mean(v)) for k, v in scores.executed.items()},
+        violation_planned_max=float(max(scores.viol_planned, default=0.0)),
+        violation_executed_max=float(max(scores.viol_executed, default=0.0)),
         plan_latency_ms_p50=p50, plan_latency_ms_p99=p99,
         plan_latency_warm_ms_p50=float(np.percentile(warm, 50)) if warm else None,
         plan_latency_warm_ms_p99=float(np.percentile(warm, 99)) if warm else None,
-        control_rate_hz_loop=ticks / loop_time if loop_time > 0 else 0.0,
-        control_rate_hz_planner=planner_rate,
+        control_rate_hz_loop=run.ticks / run.loop_time if run.loop_time > 0 else 0.0,
+        control_rate_hz_planner=sustained_rate(H, spec.planner.replan_margin, dt, p99 / 1000.0),
         plans=sum(int(s.get("plans", 0)) for s in stats_all),
         cold_plans=sum(int(s.get("cold_plans", 0)) for s in stats_all),
         deadline_misses=sum(int(s.get("deadline_misses", 0)) for s in stats_all),
         nonfinite_plans=sum(int(s.get("non_finite_plans", 0)) for s in stats_all),
-        joint_means={name: float(q_sum[j] / q_count) for j, name in enumerate(q_names)} if q_count else {},
-        overrides=list(overrides or []),
+        joint_means={name: float(run.q_sum[j] / run.q_count) for j, name in enumerate(run.q_names)}
+        if run.q_count else {},
     )
-    (out_dir / "summary.json").write_text(summary.to_json())
-    return summary
-
-
-def _score_plan(controller: MPCController, objective: Any, terms: dict[str, list[float]],
-                violations: list[float]) -> None:
-    """Record the active plan's per-term rewards and constraint violation."""
-    result = controller.last_result
-    plan = controller.last_plan
-    if result is None or plan is None:
-        return
-    for name, value in getattr(result, "reward_terms", {}).items():
-        terms.setdefault(name, []).extend(value.detach().float().cpu().tolist())
-    if objective.constraints is not None:
-        violations.append(float(objective.constraints.violation(plan).max()))
-
-
-def _score_executed(rec: _Recorder, objective: Any, layout: Any, dt: float, H: int,
-                    terms: dict[str, list[float]], violations: list[float]) -> None:
-    """Score executed windows of H+1 steps (stride H+1) with the task's reward and constraints."""
-    windows = []
-    for rows in rec.rows:
-        arr = np.asarray(rows)
-        for s in range(0, len(arr) - H, H + 1):
-            windows.append(arr[s:s + H + 1])
-    if not windows:
-        return
-    tau = torch.as_tensor(np.stack(windows), dtype=torch.float32)
-    out = objective.reward(Trajectory(tau, layout, dt))
-    for name, value in out.terms.items():
-        terms.setdefault(name, []).extend(value.detach().float().tolist())
-    if objective.constraints is not None:
-        violations.append(float(objective.constraints.violation(tau).max()))
 
 
 def sustained_rate(horizon: int, margin: int, dt: float, latency_s: float) -> float:
@@ -281,3 +329,59 @@ def sustained_rate(horizon: int, margin: int, dt: float, latency_s: float) -> fl
     period = horizon - margin if margin > 0 else horizon
     cycle = period * dt + max(0.0, latency_s - margin * dt)
     return period / cycle
+
+
+def check_env(task: Task) -> None:
+    """The task's env config is valid for its robot (one line naming the key otherwise)."""
+    try:
+        robots.config_class(task.spec.robot).coerce(task.spec.env)
+    except DmpcError as exc:
+        raise DmpcError(f"env: {exc}") from None
+
+
+def run_one(task: Task, out: Path, overrides: list[str] | None = None, *, live: bool = False,
+            video: bool = False) -> EpisodeSummary:
+    """Load the planner for ``task`` and run its episodes into ``out``; returns the EpisodeSummary.
+
+    ``live`` shows the terminal view; ``video`` also renders a clip of one episode (robots whose entry
+    has a ``render``).
+    """
+    loaded = load_task_checkpoint(task, task.spec.planner.device)
+    planner = build_planner(task, loaded)
+    check_env(task)
+    ensure_dir(out)
+    atomic_write_text(out / "task.json", json.dumps(task.config, indent=2))
+
+    def factory(env_cfg: dict[str, Any]) -> Any:
+        return robots.make(task.spec.robot, env_cfg)
+
+    if live:
+        from dmpc.cli.live import LiveView
+
+        with LiveView(task.spec.name, task.spec.run.episodes) as view:
+            summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides, on_tick=view.update)
+    else:
+        summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides)
+    if video:
+        render_video(task, planner, out / "episode0.mp4")
+    return summary
+
+
+def render_video(task: Task, planner: Planner, path: Path, seconds: float = 10.0) -> Path:
+    """A clip of the first episode (at most ``seconds``) through the robot's ``render``; returns its path."""
+    render = robots.piece(task.spec.robot, "render", "dmpc run --video")
+    controller = MPCController.from_spec(planner.sampler, planner.layout, task.spec.planner, seed=task.spec.seed)
+
+    def policy(obs: Any, info: dict[str, Any]) -> Any:
+        state = torch.as_tensor(np.asarray(info["state"])[None], dtype=torch.float32, device=planner.device)
+        if controller.tick == 0:
+            controller.reset(state)
+        return controller.act(state)[0].cpu().numpy()
+
+    env = robots.make(task.spec.robot, task.spec.env)
+    try:
+        result = render(env, policy, min(task.spec.run.seconds, seconds), path)
+    finally:
+        controller.close()
+        env.close()
+    return Path(getattr(result, "path", path))

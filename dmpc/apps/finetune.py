@@ -48,46 +48,55 @@ import copy
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pydantic
 import torch
-from pydantic import BaseModel, ConfigDict, Field
-from safetensors.torch import save as st_save
+from pydantic import Field
 
+from dmpc import robots
+from dmpc.apps.progress import ProgressView, sparkline
+from dmpc.device import resolve_device
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.normalizer import Normalizer
 from dmpc.diffusion.schedulers import DDPMScheduler
-from dmpc.diffusion.training import x0_loss
+from dmpc.diffusion.training import ema_update, optimizer_step, x0_loss
 from dmpc.errors import DmpcError
 from dmpc.io.checkpoint import (
-    FOLDER_STEM,
     CheckpointMeta,
     LoadedCheckpoint,
-    atomic_write_bytes,
     check_layout,
     checkpoint_paths,
-    json_sha256,
     load_checkpoint,
     read_metadata,
-    read_state_file,
-    resolve_device,
     save_checkpoint,
     state_tensors,
     strip_prefix,
-    utc_now,
 )
+from dmpc.io.files import atomic_write_bytes, json_sha256, utc_now
+from dmpc.io.run_state import (
+    check_same_config,
+    load_optimizer,
+    optimizer_tensors,
+    prepare_run_folder,
+    read_state,
+    write_state,
+)
+from dmpc.io.windows import WindowSet
 from dmpc.layout import Layout
 from dmpc.models import build_model, model_arguments, model_names
+from dmpc.settings import Settings
 
 STATE_FILE = "finetune_state.safetensors"
 RETURNS_FILE = "returns.json"
 PLOT_FILE = "returns.png"
 STATE_FORMAT = "dmpc-finetune-state"
 STATE_VERSION = 1
+OWNED_FILES = (STATE_FILE, RETURNS_FILE, PLOT_FILE, "checkpoint.json", "checkpoint.safetensors")
 
 #: Fields that may differ between a run and its resumption (they do not change what an iteration does).
 RESUME_FREE_FIELDS = frozenset({"out", "device", "iterations", "resume", "overwrite", "progress"})
@@ -97,13 +106,13 @@ RESUME_FREE_FIELDS = frozenset({"out", "device", "iterations", "resume", "overwr
 # config
 
 
-class FinetuneConfig(BaseModel):
+class FinetuneConfig(Settings):
     """Settings of one finetuning run; unknown keys are refused. Each field is a `dmpc finetune` flag.
 
     Construction errors are one-line DmpcErrors naming the key.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    source: ClassVar[str] = "finetune config"
 
     checkpoint: str | None = Field(None, description="the prior (a diffusion checkpoint); with from_scratch "
                                                      "only its model spec and scheduler are used")
@@ -153,17 +162,6 @@ class FinetuneConfig(BaseModel):
     resume: bool = Field(False, description="continue the run saved in out (same config)")
     overwrite: bool = Field(False, description="start afresh even if out already holds a run")
     progress: bool = Field(True, description="show a rich progress view with the return curve")
-
-    def __init__(self, **data: Any) -> None:
-        try:
-            super().__init__(**data)
-        except pydantic.ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(p) for p in err["loc"])
-            msg = str(err["msg"]).removeprefix("Value error, ")
-            if err["type"] == "extra_forbidden":
-                msg = f"unknown key; valid: {', '.join(FinetuneConfig.model_fields)}"
-            raise DmpcError(f"finetune config: {loc + ': ' if loc else ''}{msg}") from None
 
     @pydantic.field_validator("model")
     @classmethod
@@ -244,7 +242,12 @@ def reward_weights(returns: torch.Tensor, temperature: float, top_k: int) -> tor
 
 @dataclass(frozen=True)
 class ReturnSpec:
-    """How R_r is computed from executed rows (see the module docstring)."""
+    """How R_r of a window is scored: the robot's per-step return r_t, averaged, minus the fall penalty.
+
+    ``step_return(rows (R, W), layout) -> (R,)`` is the robot entry's ``finetune_return``; without
+    one, the Go2's velocity-tracking return with the given weights (``lin``, ``yaw``, ``alive``,
+    ``sigma``), whose defaults reproduce the Go2 env's reward.
+    """
 
     lin: float = 1.0
     yaw: float = 0.5
@@ -252,48 +255,23 @@ class ReturnSpec:
     sigma: float = 0.25
     fall_penalty: float = 1.0
     fall_window: int = 25
-    lin_vel_field: str = "base_lin_vel"
-    ang_vel_field: str = "base_ang_vel"
-    command_field: str = "command"
+    step_return: Callable[[torch.Tensor, Layout], torch.Tensor] | None = None
 
     @classmethod
-    def from_config(cls, cfg: FinetuneConfig) -> ReturnSpec:
+    def from_config(cls, cfg: FinetuneConfig, robot: str) -> ReturnSpec:
+        """The spec of a run of ``robot`` (its entry's ``finetune_return`` built from ``cfg``)."""
+        make = robots.piece(robot, "finetune_return", "dmpc finetune")
         return cls(cfg.return_lin, cfg.return_yaw, cfg.return_alive, cfg.return_sigma, cfg.fall_penalty,
-                   cfg.fall_window)
+                   cfg.fall_window, make(cfg))
 
     def row_rewards(self, rows: torch.Tensor, layout: Layout) -> torch.Tensor:
-        """(R, D) executed rows -> (R,) per-step reward r_t."""
-        try:
-            v = rows[:, layout.index(self.lin_vel_field, [0, 1])]
-            w = rows[:, layout.index(self.ang_vel_field, [2])][:, 0]
-            c = rows[:, layout.index(self.command_field, [0, 1, 2])]
-        except DmpcError as exc:
-            raise DmpcError(f"realized return: {exc} (it reads the fields {self.lin_vel_field}, "
-                            f"{self.ang_vel_field}, {self.command_field})") from None
-        e_xy = ((v - c[:, :2]) ** 2).sum(-1)
-        e_yaw = (w - c[:, 2]) ** 2
-        return (self.lin * torch.exp(-e_xy / self.sigma) + self.yaw * torch.exp(-e_yaw / self.sigma)
-                + self.alive)
+        """(R, W) executed rows -> (R,) per-step return r_t."""
+        fn = self.step_return
+        if fn is None:
+            from dmpc.robots.go2.returns import TrackingReturn
 
-
-@dataclass
-class WindowSet:
-    """Windows of ``length`` rows over ``rows`` (R, D): window i is rows[starts[i] : starts[i] + length]."""
-
-    rows: torch.Tensor  # (R, D) float32, physical
-    starts: torch.Tensor  # (N,) long
-    fell: torch.Tensor  # (N,) bool: the window ends in a fall
-    returns: torch.Tensor  # (N,) float32: R_r
-    length: int
-
-    @property
-    def num_windows(self) -> int:
-        return int(self.starts.shape[0])
-
-    def gather(self, idx: torch.Tensor) -> torch.Tensor:
-        """(len(idx), L, D) windows."""
-        s = self.starts[idx]
-        return self.rows[s[:, None] + torch.arange(self.length, device=s.device)[None, :]]
+            fn = TrackingReturn(self.lin, self.yaw, self.alive, self.sigma)
+        return fn(rows, layout)
 
 
 def cut_windows(rows: torch.Tensor, seg_len: torch.Tensor, seg_fell: torch.Tensor, length: int, stride: int,
@@ -313,7 +291,7 @@ def cut_windows(rows: torch.Tensor, seg_len: torch.Tensor, seg_fell: torch.Tenso
     r = spec.row_rewards(rows, layout) if rows.shape[0] else torch.zeros(0)
     cs = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(r.to(torch.float64), 0)])
     ret = (cs[st + length] - cs[st]) / length - spec.fall_penalty * fl.to(torch.float64)
-    return WindowSet(rows, st, fl, ret.to(torch.float32), length)
+    return WindowSet(rows, st, length, returns=ret.to(torch.float32), fell=fl)
 
 
 def windows_in_range(ws: WindowSet, normalizer: Normalizer, limit: float | None) -> WindowSet:
@@ -329,7 +307,7 @@ def windows_in_range(ws: WindowSet, normalizer: Normalizer, limit: float | None)
     rows_ok = ((ws.rows - off).abs() <= limit * scale).all(dim=1)
     cs = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum((~rows_ok).long(), 0)])
     keep = (cs[ws.starts + ws.length] - cs[ws.starts]) == 0
-    return WindowSet(ws.rows, ws.starts[keep], ws.fell[keep], ws.returns[keep], ws.length)
+    return ws.select(keep)
 
 
 class ReplayBuffer:
@@ -414,7 +392,7 @@ def dataset_windows(path: str, length: int, layout: Layout, spec: ReturnSpec) ->
 
 @dataclass
 class RolloutResult:
-    """One iteration's rollouts: a segment (T_i, D) rows + fell flag per env, and step statistics."""
+    """One iteration's rollouts: a segment (T_i, W) rows + fell flag per env, and step statistics."""
 
     segments: list[tuple[np.ndarray, bool]]
     env_steps: int
@@ -426,52 +404,33 @@ class RolloutResult:
 
 
 def rollout(planner: Any, task: Any, envs: list[Any], *, seconds: float, seeds: list[int], planner_seed: int,
-            on_tick: Any = None) -> RolloutResult:
-    """Run the planner in lockstep MPC on ``envs`` (reset with ``seeds``) for ``seconds``; record every step."""
+            on_tick: Callable[[int, int], None] | None = None) -> RolloutResult:
+    """The planner in lockstep MPC on ``envs`` (reset with ``seeds``) for ``seconds``; every step recorded.
+
+    A segment's rows are ``[state the controller saw, action the env applied]``.
+    """
+    from dmpc.apps.evaluate import MPCPolicy
+    from dmpc.apps.rollout import rollout as run_envs
     from dmpc.mpc.runtime import MPCController
 
     t0 = time.perf_counter()
-    layout, dt = planner.layout, planner.dt
-    n = len(envs)
-    states: list[np.ndarray] = []
-    for env, s in zip(envs, seeds, strict=True):
-        _, info = env.reset(seed=int(s))
-        states.append(np.asarray(info.get("observed_state", info["state"]), dtype=np.float64))
-    rows: list[list[np.ndarray]] = [[] for _ in range(n)]
-    alive = np.ones(n, dtype=bool)
-    fell = np.zeros(n, dtype=bool)
-    env_reward = 0.0
-    steps = int(round(seconds / dt))
-    controller = MPCController.from_spec(planner.sampler, layout, task.spec.planner, mode="lockstep",
+    steps = int(round(seconds / planner.dt))
+    controller = MPCController.from_spec(planner.sampler, planner.layout, task.spec.planner, mode="lockstep",
                                          seed=int(planner_seed))
     try:
-        controller.reset(torch.as_tensor(np.stack(states), dtype=torch.float32, device=planner.device))
-        for step in range(steps):
-            state_t = torch.as_tensor(np.stack(states), dtype=torch.float32, device=planner.device)
-            action = controller.act(state_t).detach().cpu().numpy().astype(np.float64)
-            for i, env in enumerate(envs):
-                if not alive[i]:
-                    continue
-                _, r, terminated, truncated, info = env.step(action[i])
-                applied = np.asarray(info.get("action", action[i]), dtype=np.float64)
-                rows[i].append(np.concatenate([states[i], applied]).astype(np.float32))
-                states[i] = np.asarray(info.get("observed_state", info["state"]), dtype=np.float64)
-                env_reward += float(r)
-                if terminated:
-                    fell[i] = True
-                if terminated or truncated:
-                    alive[i] = False
-            if on_tick is not None:
-                on_tick(step + 1, steps)
-            if not alive.any():
-                break
+        out = run_envs(envs, MPCPolicy(controller, planner.device), steps, seeds=[int(s) for s in seeds],
+                       on_tick=None if on_tick is None else (lambda t: on_tick(t + 1, steps)))
         stats = controller.stats()
     finally:
         controller.close()
-    segments = [(np.stack(r) if r else np.zeros((0, layout.dim), np.float32), bool(f)) for r, f in zip(rows, fell,
-                                                                                                        strict=True)]
-    return RolloutResult(segments=segments, env_steps=sum(len(r) for r in rows), env_reward=env_reward,
-                         falls=int(fell.sum()), wall_s=time.perf_counter() - t0, plans=int(stats["plans"]),
+    reward = 0.0
+    for t in range(max((e.length for e in out.episodes), default=0)):  # the order the envs were stepped in
+        for e in out.episodes:
+            if t < e.length:
+                reward += e.rewards[t]
+    segments = [(e.rows("seen", "applied").astype(np.float32), e.terminated) for e in out.episodes]
+    return RolloutResult(segments=segments, env_steps=out.env_steps, env_reward=reward, falls=out.falls,
+                         wall_s=time.perf_counter() - t0, plans=int(stats["plans"]),
                          nonfinite_plans=int(stats["non_finite_plans"]))
 
 
@@ -509,7 +468,7 @@ class _Finetune:
         spec = self.task.spec
         self.layout, self.dt = resolve_layout(spec)
         self.H = spec.planner.horizon
-        self.returns_spec = ReturnSpec.from_config(cfg)
+        self.returns_spec = ReturnSpec.from_config(cfg, spec.robot)
         self.returns_spec.row_rewards(torch.zeros((1, self.layout.dim)), self.layout)  # the fields exist
         env_cfg = copy.deepcopy(dict(spec.env))
         if cfg.randomize:
@@ -532,6 +491,7 @@ class _Finetune:
         self.created_utc = utc_now()
         self.planner = self._build_planner()
         self.envs = [robots.make(spec.robot, env_cfg) for _ in range(cfg.envs)]
+        self.phase_bar = 0  # the progress view's bar of the current phase (rollout / train)
 
     # -- setup --------------------------------------------------------------------------------
     def _build_model(self) -> None:
@@ -600,14 +560,15 @@ class _Finetune:
         return build_planner(self.task, loaded)
 
     # -- one iteration ------------------------------------------------------------------------
-    def run_iteration(self, view: _View) -> dict[str, Any]:
+    def run_iteration(self, view: ProgressView) -> dict[str, Any]:
         cfg, it = self.cfg, self.iteration
         t0 = time.perf_counter()
         seeds = [_iteration_seed(cfg.seed, it, 1) % (2**31) + i for i in range(cfg.envs)]
         self.planning_wrapper.model.eval()
-        view.phase("rollout", int(round(cfg.rollout_seconds / self.dt)))
+        view.reset(self.phase_bar, total=int(round(cfg.rollout_seconds / self.dt)), description="rollout")
         ro = rollout(self.planner, self.task, self.envs, seconds=cfg.rollout_seconds, seeds=seeds,
-                     planner_seed=_iteration_seed(cfg.seed, it, 2) % (2**31), on_tick=view.tick)
+                     planner_seed=_iteration_seed(cfg.seed, it, 2) % (2**31),
+                     on_tick=lambda done, total: view.update(self.phase_bar, completed=done))
         if not self.normalizer_fitted:
             rows = [r for r, _ in ro.segments if len(r)]
             if rows:
@@ -620,7 +581,7 @@ class _Finetune:
         self.buffer.add(ro.segments, it)
         windows = self._in_range(self.buffer.windows(self.returns_spec, self.layout))
         t1 = time.perf_counter()
-        view.phase("train", cfg.steps_per_iteration)
+        view.reset(self.phase_bar, total=cfg.steps_per_iteration, description="train")
         loss = self._train(windows, view)
         self.env_steps_total += ro.env_steps
         lengths = [len(r) for r, _ in ro.segments]
@@ -651,9 +612,7 @@ class _Finetune:
     def _in_range(self, ws: WindowSet) -> WindowSet:
         return windows_in_range(ws, self.wrapper.normalizer, self.cfg.max_normalized)
 
-    def _train(self, windows: WindowSet, view: _View) -> float | None:
-        from dmpc.apps.train import ema_update
-
+    def _train(self, windows: WindowSet, view: ProgressView) -> float | None:
         cfg, dev = self.cfg, self.device
         n_ds = int(round(cfg.mix_ratio * cfg.batch_size)) if self.data else 0
         n_buf = cfg.batch_size - n_ds
@@ -683,11 +642,7 @@ class _Finetune:
             batch = torch.cat(parts).to(dev)
             w = reward_weights(torch.cat(rets), cfg.temperature, cfg.top_k).to(dev)
             loss = x0_loss(self.wrapper, self.scheduler, batch, w, noise_gen, cond_idx=self.cond_idx)
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            self.opt.step()
+            optimizer_step(self.opt, loss, params, cfg.grad_clip)
             if self.ema is not None:
                 ema_update(self.ema, self.model, float(cfg.ema_decay))  # type: ignore[arg-type]
             value = float(loss.detach())
@@ -695,7 +650,7 @@ class _Finetune:
                 raise DmpcError(f"finetuning diverged at iteration {self.iteration + 1}, step {step}: loss is "
                                 f"{value}; lower lr or raise temperature")
             total += value
-            view.tick(step + 1, cfg.steps_per_iteration)
+            view.update(self.phase_bar, completed=step + 1)
         self.model.eval()
         return total / cfg.steps_per_iteration
 
@@ -708,18 +663,14 @@ class _Finetune:
                 "created_utc": self.created_utc, "saved_utc": utc_now()}
 
     def save(self) -> None:
-        from dmpc.apps.train import _optimizer_tensors
-
         tensors = state_tensors(self.model, "model")
         if self.ema is not None:
             tensors.update(state_tensors(self.ema, "ema"))
         tensors.update({f"normalizer.{k}": v for k, v in self.wrapper.normalizer.to_tensors().items()})
-        opt_tensors, opt_info = _optimizer_tensors(self.opt)
+        opt_tensors, opt_info = optimizer_tensors(self.opt)
         tensors.update(opt_tensors)
         tensors.update(self.buffer.to_tensors())
-        doc = self._doc(opt_info)
-        blob = st_save(tensors, metadata={"format": STATE_FORMAT, "json": json.dumps(doc, allow_nan=False)})
-        atomic_write_bytes(self.out / STATE_FILE, blob)  # the one file resume reads: all or nothing
+        write_state(self.out / STATE_FILE, tensors, self._doc(opt_info), STATE_FORMAT)  # all or nothing
         last = self.history[-1] if self.history else {}
         meta = CheckpointMeta(layout=self.layout, horizon=self.H, dt=self.dt, step=self.iteration,
                               train_config=self.cfg.model_dump(mode="json"), train_config_sha256=self.cfg.sha256(),
@@ -731,15 +682,9 @@ class _Finetune:
         write_returns(self.out, self.history)
 
     def restore(self) -> None:
-        from dmpc.apps.train import _load_optimizer
-
         path = self.out / STATE_FILE
-        tensors, doc = read_state_file(path, STATE_FORMAT, STATE_VERSION, "finetuning state")
-        if doc.get("config_sha256") != self.cfg.sha256():
-            saved, mine = doc.get("config", {}), self.cfg.model_dump(mode="json")
-            diff = [k for k in mine if k not in RESUME_FREE_FIELDS and saved.get(k) != mine[k]]
-            detail = ", ".join(f"{k} ({saved.get(k)!r} saved, {mine[k]!r} now)" for k in diff) or "config hash"
-            raise DmpcError(f"resume: the config differs from the saved run in {path.parent}: {detail}")
+        tensors, doc = read_state(path, STATE_FORMAT, STATE_VERSION, "finetuning state")
+        check_same_config(doc, self.cfg.model_dump(mode="json"), self.cfg.sha256(), RESUME_FREE_FIELDS, path.parent)
         try:
             self.model.load_state_dict(strip_prefix(tensors, "model"))
             if self.ema is not None:
@@ -747,7 +692,7 @@ class _Finetune:
             norm = strip_prefix(tensors, "normalizer")
             self.wrapper.normalizer.offset.copy_(norm["offset"])
             self.wrapper.normalizer.scale.copy_(norm["scale"])
-            _load_optimizer(self.opt, tensors, doc["optimizer"])
+            load_optimizer(self.opt, tensors, doc["optimizer"])
             self.buffer.load_tensors(tensors)
         except (RuntimeError, KeyError, ValueError) as exc:
             raise DmpcError(f"resume: {path} does not fit this model ({exc})") from None
@@ -807,91 +752,19 @@ def write_returns(out: Path, history: list[dict[str, Any]]) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
-# progress
-
-
-_SPARK = "▁▂▃▄▅▆▇█"
-
-
-def sparkline(values: list[float | None]) -> str:
-    """A one-line unicode curve of ``values`` (None shown as a space)."""
-    vals = [v for v in values if v is not None and math.isfinite(v)]
-    if not vals:
-        return ""
-    lo, hi = min(vals), max(vals)
-    out = []
-    for v in values:
-        if v is None or not math.isfinite(v):
-            out.append(" ")
-        else:
-            out.append(_SPARK[int(round((v - lo) / (hi - lo) * (len(_SPARK) - 1))) if hi > lo else 3])
-    return "".join(out)
-
-
-class _View:
-    """A rich view: an iteration bar with the return curve, and a bar for the current phase (no-op when off)."""
-
-    def __init__(self, total: int, start: int, enabled: bool) -> None:
-        self.enabled = enabled
-        if not enabled:
-            return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("{task.fields[info]}"), TimeElapsedColumn())
-        self.iters = self.progress.add_task("finetune", total=total, completed=start, info="")
-        self.sub = self.progress.add_task("rollout", total=1, info="")
-
-    def __enter__(self) -> _View:
-        if self.enabled:
-            self.progress.__enter__()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.enabled:
-            self.progress.__exit__(*exc)
-
-    def phase(self, name: str, total: int) -> None:
-        if self.enabled:
-            self.progress.reset(self.sub, total=total, description=name, info="")
-
-    def tick(self, done: int, total: int) -> None:
-        if self.enabled and (done == total or done % 5 == 0):
-            self.progress.update(self.sub, completed=done)
-
-    def iteration_done(self, history: list[dict[str, Any]]) -> None:
-        if not self.enabled:
-            return
-        h = history[-1]
-        curve = sparkline([e["return_mean"] for e in history])
-        ret = "n/a" if h["return_mean"] is None else f"{h['return_mean']:.3f}"
-        self.progress.update(self.iters, completed=h["iteration"],
-                             info=f"return {ret}  falls {h['falls']}/{h['episodes']}  curve {curve}")
-        loss = "n/a" if h["loss"] is None else f"{h['loss']:.4f}"
-        self.progress.console.print(f"iteration {h['iteration']}: return {ret}, env reward/step "
-                                    f"{h['env_reward_per_step']:.3f}, falls {h['falls']}/{h['episodes']}, "
-                                    f"loss {loss}, {h['env_steps']} env steps, "
-                                    f"{h['rollout_s'] + h['train_s']:.1f} s")
-
-
-# ----------------------------------------------------------------------------------------------
 # entry point
 
 
-def _prepare_out(cfg: FinetuneConfig) -> None:
-    out = Path(cfg.out)
-    if out.exists() and not out.is_dir():
-        raise DmpcError(f"out: {out} exists and is not a folder")
-    owned = [out / STATE_FILE, out / RETURNS_FILE, out / PLOT_FILE, out / f"{FOLDER_STEM}.json",
-             out / f"{FOLDER_STEM}.safetensors"]
-    held = (out / STATE_FILE).exists()
-    if not cfg.resume and held:
-        if not cfg.overwrite:
-            raise DmpcError(f"out: {out} already holds a finetuning run; pass resume=True to continue it or "
-                            f"overwrite=True to start afresh")
-        for p in owned:
-            p.unlink(missing_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
+def _report(view: ProgressView, bar: int, history: list[dict[str, Any]]) -> None:
+    """The iteration bar's return curve and one line per finished iteration."""
+    h = history[-1]
+    curve = sparkline([e["return_mean"] for e in history])
+    ret = "n/a" if h["return_mean"] is None else f"{h['return_mean']:.3f}"
+    view.update(bar, completed=h["iteration"], info=f"return {ret}  falls {h['falls']}/{h['episodes']}  curve {curve}")
+    loss = "n/a" if h["loss"] is None else f"{h['loss']:.4f}"
+    view.print(f"iteration {h['iteration']}: return {ret}, env reward/step {h['env_reward_per_step']:.3f}, "
+               f"falls {h['falls']}/{h['episodes']}, loss {loss}, {h['env_steps']} env steps, "
+               f"{h['rollout_s'] + h['train_s']:.1f} s")
 
 
 def finetune(cfg: FinetuneConfig | dict[str, Any]) -> FinetuneResult:
@@ -904,16 +777,19 @@ def finetune(cfg: FinetuneConfig | dict[str, Any]) -> FinetuneResult:
         raise DmpcError(f"resume: no saved run to resume: {Path(cfg.out) / STATE_FILE} not found")
     run = _Finetune(cfg)
     try:
-        _prepare_out(cfg)
+        prepare_run_folder(Path(cfg.out), state_file=STATE_FILE, owned=OWNED_FILES, resume=cfg.resume,
+                           overwrite=cfg.overwrite, what="finetuning run")
         if cfg.resume:
             run.restore()
-        with _View(cfg.iterations, run.iteration, cfg.progress) as view:
+        with ProgressView(cfg.progress) as view:
+            bar = view.add("finetune", total=cfg.iterations, completed=run.iteration)
+            run.phase_bar = view.add("rollout", total=1)
             if run.iteration >= cfg.iterations:
                 run.save()  # nothing left to do; make sure the outputs reflect the state
             while run.iteration < cfg.iterations:
                 run.run_iteration(view)
                 run.save()
-                view.iteration_done(run.history)
+                _report(view, bar, run.history)
     finally:
         run.close()
     return FinetuneResult(path=Path(cfg.out), iteration=run.iteration, history=run.history, wrapper=run.wrapper,
@@ -932,7 +808,6 @@ __all__ = [
     "finetune",
     "reward_weights",
     "rollout",
-    "sparkline",
     "windows_in_range",
     "write_returns",
 ]

@@ -14,15 +14,15 @@ from pathlib import Path
 
 import torch
 
-from dmpc.assets import ASSETS  # noqa: E402
+from dmpc import robots
+from dmpc.assets import ASSETS
+from dmpc.device import resolve_device
 from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 from dmpc.errors import DmpcError
-from dmpc.io.checkpoint import LoadedCheckpoint, check_layout, checkpoint_paths, load_checkpoint, resolve_device
+from dmpc.io.checkpoint import LoadedCheckpoint, check_layout, checkpoint_paths, load_checkpoint
 from dmpc.layout import Layout
 from dmpc.sampler import DiffusionSampler
 from dmpc.task import Objective, Task, resolve_layout
-
-DEFAULT_CHECKPOINTS = {"go2": ASSETS / "go2_walk"}
 
 
 def checkpoint_path(task: Task) -> Path:
@@ -31,9 +31,7 @@ def checkpoint_path(task: Task) -> Path:
     robot's shipped checkpoint when the task names none."""
     ref = task.spec.checkpoint
     if ref is None:
-        if task.spec.robot not in DEFAULT_CHECKPOINTS:
-            raise DmpcError(f"checkpoint: robot '{task.spec.robot}' ships no checkpoint; set checkpoint: PATH")
-        return DEFAULT_CHECKPOINTS[task.spec.robot]
+        return robots.default_checkpoint(task.spec.robot)
     p = Path(ref).expanduser()
     candidates = [p] if p.is_absolute() else [task.base_dir / p, Path.cwd() / p, ASSETS / p]
     for c in candidates:

@@ -31,37 +31,36 @@ import copy
 import hashlib
 import json
 import math
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field, ValidationError, field_validator
-from safetensors.torch import save as st_save
-from torch import nn
+from pydantic import AliasChoices, ConfigDict, Field, field_validator
 
+from dmpc.apps.progress import ProgressView
+from dmpc.device import resolve_device
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.normalizer import Normalizer
 from dmpc.diffusion.schedulers import DDPMScheduler
-from dmpc.diffusion.training import x0_loss
+from dmpc.diffusion.training import ema_update, optimizer_step, x0_loss
 from dmpc.errors import DmpcError
-from dmpc.io.checkpoint import (
-    FOLDER_STEM,
-    CheckpointMeta,
-    atomic_write_bytes,
-    file_sha256,
-    json_sha256,
-    read_state_file,
-    resolve_device,
-    save_checkpoint,
-    state_tensors,
-    strip_prefix,
-    utc_now,
+from dmpc.io.checkpoint import CheckpointMeta, save_checkpoint, state_tensors, strip_prefix
+from dmpc.io.dataset import Dataset, dataset_dt
+from dmpc.io.files import atomic_write_bytes, file_sha256, json_sha256, utc_now
+from dmpc.io.run_state import (
+    check_same_config,
+    load_optimizer,
+    optimizer_tensors,
+    prepare_run_folder,
+    read_state,
+    write_state,
 )
+from dmpc.io.windows import WindowSet, split_windows
 from dmpc.layout import Layout
 from dmpc.models import build_model, model_arguments, model_names
+from dmpc.settings import Settings
 
 STATE_FILE = "train_state.safetensors"
 LOG_FILE = "train_log.jsonl"
@@ -72,10 +71,11 @@ STATE_VERSION = 1
 RESUME_FREE_FIELDS = frozenset({"out", "device", "save_every", "log_every", "val_every", "resume", "overwrite"})
 
 
-class TrainConfig(BaseModel):
+class TrainConfig(Settings):
     """Settings of one pretraining run; unknown keys are refused. Each field is a `dmpc train` flag."""
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    source: ClassVar[str] = "train config"
 
     dataset: str | None = Field(None, description="HDF5 episode file (dmpc.io.dataset.Dataset); not used by "
                                                   "train_on_windows")
@@ -135,17 +135,13 @@ class TrainConfig(BaseModel):
 
 
 def parse_train_config(data: dict[str, Any], source: str = "train config") -> TrainConfig:
-    """Validate a plain dict; a failure is a one-line DmpcError naming the key."""
+    """Validate a plain dict; a failure is a one-line DmpcError naming the key (and ``source``)."""
     try:
-        return TrainConfig.model_validate(data)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            msg = f"unknown key; valid: {', '.join(TrainConfig.model_fields)}"
-        more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
-        raise DmpcError(f"{source}: {loc}: {msg}{more}") from None
+        return TrainConfig.parse(data)
+    except DmpcError as exc:
+        text = str(exc)
+        raise DmpcError(source + text[len(TrainConfig.source):] if text.startswith(TrainConfig.source)
+                        else text) from None
 
 
 @dataclass
@@ -164,87 +160,15 @@ Callback = Callable[[int, float], None]
 
 
 # -- data ----------------------------------------------------------------------------------------
-def split_windows(
-    n: int, episode_ids: torch.Tensor | None, val_fraction: float, seed: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(train_idx, val_idx) into ``n`` windows: whole episodes are held out when ``episode_ids`` (n,) is given.
-
-    At least one episode (or window) is held out when ``val_fraction > 0`` and there are two or more;
-    the choice is a seeded permutation, so it is the same on every run with the same seed.
-    """
-    g = torch.Generator().manual_seed(int(seed) + 7919)
-    all_idx = torch.arange(n)
-    if val_fraction <= 0:
-        return all_idx, all_idx[:0]
-    if episode_ids is None:
-        if n < 2:
-            return all_idx, all_idx[:0]
-        perm = torch.randperm(n, generator=g)
-        n_val = min(n - 1, max(1, round(val_fraction * n)))
-        return perm[n_val:].sort().values, perm[:n_val].sort().values
-    ids = torch.as_tensor(episode_ids).reshape(-1).cpu()
-    if ids.shape[0] != n:
-        raise DmpcError(f"episode_ids has {ids.shape[0]} entries for {n} windows")
-    episodes = torch.unique(ids)
-    if episodes.numel() < 2:
-        return all_idx, all_idx[:0]
-    perm = episodes[torch.randperm(episodes.numel(), generator=g)]
-    n_val = min(episodes.numel() - 1, max(1, round(val_fraction * episodes.numel())))
-    is_val = torch.isin(ids, perm[:n_val])
-    return all_idx[~is_val], all_idx[is_val]
-
-
-@dataclass
-class WindowData:
-    """Windows as (start rows into ``rows``): window i is ``rows[starts[i] : starts[i] + length]``.
-
-    Storing the step rows once (not every overlapping window) keeps a dataset's memory at 1/length.
-    """
-
-    rows: torch.Tensor  # (R, D) float32, physical units
-    starts: torch.Tensor  # (N,) long
-    length: int  # L = H + 1
-    episode_ids: torch.Tensor | None  # (N,) long, the episode of each window
-
-    @classmethod
-    def from_windows(cls, windows: torch.Tensor, episode_ids: torch.Tensor | None = None) -> WindowData:
-        n, length, dim = windows.shape
-        rows = windows.detach().to("cpu", torch.float32).reshape(n * length, dim)
-        ids = None if episode_ids is None else torch.as_tensor(episode_ids, dtype=torch.long).reshape(-1).cpu()
-        return cls(rows, torch.arange(n) * length, length, ids)
-
-    @property
-    def num_windows(self) -> int:
-        return int(self.starts.shape[0])
-
-    def gather(self, starts: torch.Tensor) -> torch.Tensor:
-        """(len(starts), L, D) windows (on the device of ``rows``)."""
-        return self.rows[starts[:, None] + torch.arange(self.length, device=starts.device)[None, :]]
-
-    def covered_rows(self, starts: torch.Tensor) -> torch.Tensor:
-        """The rows that lie in at least one of the windows starting at ``starts`` (each once)."""
-        mask = torch.zeros(self.rows.shape[0], dtype=torch.bool)
-        for j in range(self.length):
-            mask[starts + j] = True
-        return self.rows[mask]
-
-
 @dataclass
 class DatasetWindows:
-    data: WindowData
+    """A dataset file's windows and what the checkpoint records about it."""
+
+    data: WindowSet
     layout: Layout
     dt: float
     path: str
     sha256: str
-
-
-def _dataset_dt(ds: Any) -> float | None:
-    for source in (getattr(ds, "env_config", {}) or {}, getattr(ds, "meta", {}) or {}):
-        for key in ("control_dt", "dt"):
-            value = source.get(key) if isinstance(source, dict) else None
-            if isinstance(value, int | float) and not isinstance(value, bool) and value > 0:
-                return float(value)
-    return None
 
 
 def load_dataset_windows(path: str | Path, window: int, dt: float | None = None) -> DatasetWindows:
@@ -253,20 +177,15 @@ def load_dataset_windows(path: str | Path, window: int, dt: float | None = None)
     ``dt``: the control period; None reads ``env_config.control_dt`` (or ``dt``) from the file.
     """
     p = Path(path)
+    if p.is_dir():
+        raise DmpcError(f"dataset: {path} is a folder; give the dataset file (.h5)")
     if not p.is_file():
         raise DmpcError(f"dataset: file not found: {path}")
-    from dmpc.io.dataset import Dataset  # imported late: train_on_windows works without it
-
     ds = Dataset(p)
-    index = ds.window_index(window)  # (N, 2): episode position, start step
-    if len(index) == 0:
+    data = WindowSet.from_dataset(ds, window)
+    if data.num_windows == 0:
         raise DmpcError(f"dataset {path}: no episode has {window} steps (horizon + 1); nothing to train on")
-    lengths = torch.as_tensor(ds.lengths, dtype=torch.long)
-    offsets = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(lengths, 0)])
-    idx = torch.as_tensor(index, dtype=torch.long)
-    rows = torch.from_numpy(ds.rows()).to(torch.float32)
-    data = WindowData(rows, offsets[idx[:, 0]] + idx[:, 1], window, idx[:, 0].clone())
-    dt = dt if dt is not None else _dataset_dt(ds)
+    dt = dt if dt is not None else dataset_dt(ds)
     if dt is None:
         raise DmpcError(f"dataset {path}: records no control period (env_config.control_dt); pass dt")
     return DatasetWindows(data, ds.layout, float(dt), str(p.resolve()), file_sha256(p))
@@ -285,14 +204,6 @@ def learning_rate(cfg: TrainConfig, step: int) -> float:
 
 
 @torch.no_grad()
-def ema_update(ema: nn.Module, model: nn.Module, decay: float) -> None:
-    for pe, pm in zip(ema.parameters(), model.parameters(), strict=True):
-        pe.lerp_(pm.detach(), 1.0 - decay)
-    for be, bm in zip(ema.buffers(), model.buffers(), strict=True):
-        be.copy_(bm)
-
-
-@torch.no_grad()
 def validation_loss(wrapper: DenoiserWrapper, scheduler: DDPMScheduler, data: torch.Tensor, batch_size: int,
                     seed: int, cond_idx: Sequence[int] | None) -> float:
     """Mean x0 loss on ``data`` with fixed noise and steps (the same draw at every evaluation)."""
@@ -306,33 +217,6 @@ def validation_loss(wrapper: DenoiserWrapper, scheduler: DDPMScheduler, data: to
         count += batch.shape[0]
     wrapper.model.train(was_training)
     return total / max(count, 1)
-
-
-def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    sd = opt.state_dict()
-    tensors: dict[str, torch.Tensor] = {}
-    scalars: dict[str, dict[str, Any]] = {}
-    for i, st in sd["state"].items():
-        for name, v in st.items():
-            if isinstance(v, torch.Tensor):
-                tensors[f"opt.{i}.{name}"] = v.detach().to("cpu", copy=True).contiguous()
-            else:
-                scalars.setdefault(str(i), {})[name] = v
-    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
-
-
-def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], info: dict[str, Any]) -> None:
-    state: dict[int, dict[str, Any]] = {}
-    for key, v in strip_prefix(tensors, "opt").items():
-        i, name = key.split(".", 1)
-        state.setdefault(int(i), {})[name] = v
-    for i, extra in info.get("scalars", {}).items():
-        state.setdefault(int(i), {}).update(extra)
-    groups = info["param_groups"]
-    for g in groups:
-        if "betas" in g:
-            g["betas"] = tuple(g["betas"])
-    opt.load_state_dict({"state": state, "param_groups": groups})
 
 
 class _Run:
@@ -378,12 +262,10 @@ class _Run:
     def save(self) -> None:
         tensors = {**state_tensors(self.model, "model"), **state_tensors(self.ema, "ema")}
         tensors.update({f"normalizer.{k}": v for k, v in self.wrapper.normalizer.to_tensors().items()})
-        opt_tensors, opt_info = _optimizer_tensors(self.opt)
+        opt_tensors, opt_info = optimizer_tensors(self.opt)
         tensors.update(opt_tensors)
         tensors["rng.train"] = self.gen.get_state().to("cpu").contiguous()
-        doc = self._state_json(opt_info)
-        blob = st_save(tensors, metadata={"format": STATE_FORMAT, "json": json.dumps(doc, allow_nan=False)})
-        atomic_write_bytes(self.out / STATE_FILE, blob)
+        write_state(self.out / STATE_FILE, tensors, self._state_json(opt_info), STATE_FORMAT)
         meta = CheckpointMeta(layout=self.layout, horizon=self.cfg.horizon, dt=self.dt, step=self.step,
                               train_config=self.cfg.model_dump(mode="json"),
                               train_config_sha256=self.cfg.sha256(), dataset_path=self.data_info.get("path"),
@@ -399,13 +281,8 @@ class _Run:
 
     def restore(self) -> None:
         path = self.out / STATE_FILE
-        tensors, doc = read_state_file(path, STATE_FORMAT, STATE_VERSION, "training state")
-        if doc["config_sha256"] != self.cfg.sha256():
-            saved = doc["config"]
-            mine = self.cfg.model_dump(mode="json")
-            diff = [k for k in mine if k not in RESUME_FREE_FIELDS and saved.get(k) != mine[k]]
-            detail = ", ".join(f"{k} ({saved.get(k)!r} saved, {mine[k]!r} now)" for k in diff) or "config hash"
-            raise DmpcError(f"resume: the config differs from the saved run in {path.parent}: {detail}")
+        tensors, doc = read_state(path, STATE_FORMAT, STATE_VERSION, "training state")
+        check_same_config(doc, self.cfg.model_dump(mode="json"), self.cfg.sha256(), RESUME_FREE_FIELDS, path.parent)
         for key in ("sha256", "n_train", "n_val"):
             if doc["data"].get(key) != self.data_info.get(key):
                 raise DmpcError(f"resume: the training data differ from the saved run's ({key}: "
@@ -416,7 +293,7 @@ class _Run:
             norm = strip_prefix(tensors, "normalizer")
             self.wrapper.normalizer.offset.copy_(norm["offset"])
             self.wrapper.normalizer.scale.copy_(norm["scale"])
-            _load_optimizer(self.opt, tensors, doc["optimizer"])
+            load_optimizer(self.opt, tensors, doc["optimizer"])
         except (RuntimeError, KeyError, ValueError) as exc:
             raise DmpcError(f"resume: {path} does not fit this model ({exc})") from None
         if doc.get("rng_device") == self.device.type:
@@ -436,8 +313,8 @@ class _Run:
         self.model.train()
         acc = torch.zeros((), device=self.device)
         acc_n = 0
-        bar = _ProgressBar(cfg.steps, self.step, enabled=progress)
-        with bar:
+        with ProgressView(progress) as view:
+            bar = view.add("train", total=cfg.steps, completed=self.step, info="loss -  val -")
             while self.step < cfg.steps:
                 lr = learning_rate(cfg, self.step)
                 for g in self.opt.param_groups:
@@ -445,11 +322,7 @@ class _Run:
                 idx = torch.randint(0, n, (cfg.batch_size,), device=self.device, generator=self.gen)
                 batch = self.rows[self.train_starts[idx][:, None] + self.steps_in_window]  # (B, L, D)
                 loss = x0_loss(self.wrapper, self.scheduler, batch, generator=self.gen, cond_idx=self.cond_idx)
-                self.opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                self.opt.step()
+                optimizer_step(self.opt, loss, params, cfg.grad_clip)
                 ema_update(self.ema, self.model, min(cfg.ema_decay, (1 + self.step) / (10 + self.step)))
                 self.step += 1
                 acc += loss.detach()
@@ -468,85 +341,26 @@ class _Run:
                     self.history.append(entry)
                     acc.zero_()
                     acc_n = 0
-                    bar.update(self.step, mean, self.val_loss)
+                    view.update(bar, completed=self.step, info=_loss_text(mean, self.val_loss))
                 elif self.val_data.shape[0] and self.step % cfg.val_every == 0:
                     self.val_loss = validation_loss(self.ema_wrapper, self.scheduler, self.val_data,
                                                     cfg.batch_size, cfg.seed, self.cond_idx)
                     self.history.append({"step": self.step, "val_loss": self.val_loss})
-                    bar.update(self.step, None, self.val_loss)
+                    view.update(bar, completed=self.step, info=_loss_text(None, self.val_loss))
                 if self.step % cfg.save_every == 0 or last:
                     self.save()
                 if callback is not None:
                     callback(self.step, float(loss.detach()))
-                bar.advance(self.step)
+                view.update(bar, completed=self.step)
         self.model.eval()
 
 
-class _ProgressBar:
-    """A rich progress bar with the latest mean loss and validation loss (a no-op when disabled)."""
-
-    def __init__(self, total: int, start: int, enabled: bool) -> None:
-        self.enabled = enabled
-        self.total = total
-        self.start = start
-        self._last = time.monotonic()
-        if enabled:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self.progress = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-                                     TextColumn("loss {task.fields[loss]}  val {task.fields[val]}"),
-                                     TimeElapsedColumn(), TimeRemainingColumn())
-            self.task = self.progress.add_task("train", total=total, completed=start, loss="-", val="-")
-
-    def __enter__(self) -> _ProgressBar:
-        if self.enabled:
-            self.progress.__enter__()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.enabled:
-            self.progress.__exit__(*exc)
-
-    def update(self, step: int, loss: float | None, val: float | None) -> None:
-        if self.enabled:
-            fields: dict[str, str] = {}
-            if loss is not None:
-                fields["loss"] = f"{loss:.4f}"
-            if val is not None:
-                fields["val"] = f"{val:.4f}"
-            self.progress.update(self.task, completed=step, **fields)
-
-    def advance(self, step: int) -> None:
-        now = time.monotonic()
-        if self.enabled and (now - self._last > 0.1 or step == self.total):
-            self._last = now
-            self.progress.update(self.task, completed=step)
+def _loss_text(loss: float | None, val: float | None) -> str:
+    return f"loss {'-' if loss is None else f'{loss:.4f}'}  val {'-' if val is None else f'{val:.4f}'}"
 
 
 # -- entry points --------------------------------------------------------------------------------
-def _prepare_out(cfg: TrainConfig) -> None:
-    out = Path(cfg.out)
-    if out.exists() and not out.is_dir():
-        raise DmpcError(f"out: {out} exists and is not a folder")
-    if cfg.resume and cfg.overwrite:
-        raise DmpcError("resume and overwrite exclude each other: resume continues the run in out, "
-                        "overwrite starts it afresh")
-    owned = [out / STATE_FILE, out / LOG_FILE, out / f"{FOLDER_STEM}.json", out / f"{FOLDER_STEM}.safetensors"]
-    held = any(p.exists() for p in owned[:1] + owned[2:3])
-    if not cfg.resume and held:
-        if not cfg.overwrite:
-            raise DmpcError(f"out: {out} already holds a training run; pass resume=True to continue it "
-                            "or overwrite=True to start afresh")
-        for p in owned:  # a kill before the first save must not leave the old run to be resumed
-            p.unlink(missing_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
+OWNED_FILES = (STATE_FILE, LOG_FILE, "checkpoint.json", "checkpoint.safetensors")
 
 
 def _check_model_kwargs(cfg: TrainConfig) -> None:
@@ -558,7 +372,7 @@ def _check_model_kwargs(cfg: TrainConfig) -> None:
 
 
 def train_on_data(
-    data: WindowData,
+    data: WindowSet,
     layout: Layout,
     cfg: TrainConfig,
     *,
@@ -589,9 +403,9 @@ def train_on_data(
     if val_idx.numel() > cfg.val_max_windows:  # evenly spread over the held-out episodes
         val_idx = val_idx[torch.linspace(0, val_idx.numel() - 1, cfg.val_max_windows).round().long().unique()]
     train_starts = data.starts[train_idx]
-    val_windows = data.gather(data.starts[val_idx])
+    val_windows = data.gather(val_idx)
     # statistics of every step that some training window contains (each step once)
-    normalizer = Normalizer.fit(data.covered_rows(train_starts), cfg.normalizer)
+    normalizer = Normalizer.fit(data.covered_rows(train_idx), cfg.normalizer)
     sha = dataset_sha256
     if sha is None:  # in-memory data: fingerprint the windows themselves
         h = hashlib.sha256(data.rows.contiguous().numpy().tobytes())
@@ -599,7 +413,8 @@ def train_on_data(
         sha = h.hexdigest()
     data_info = {"path": dataset_path, "sha256": sha, "n_windows": data.num_windows,
                  "n_train": int(train_idx.numel()), "n_val": int(val_idx.numel())}
-    _prepare_out(cfg)
+    prepare_run_folder(Path(cfg.out), state_file=STATE_FILE, owned=OWNED_FILES, resume=cfg.resume,
+                       overwrite=cfg.overwrite, what="training run", markers=("checkpoint.json",))
     run = _Run(cfg, layout, float(dt), device, data.rows, train_starts, val_windows, normalizer, data_info)
     if cfg.resume:
         run.restore()
@@ -631,7 +446,7 @@ def train_on_windows(
     if windows.ndim != 3 or windows.shape[1] != cfg.window or windows.shape[2] != layout.dim:
         raise DmpcError(f"training windows must be (N, {cfg.window}, {layout.dim}) for horizon {cfg.horizon} "
                         f"(H + 1 steps) and the layout's width; got {tuple(windows.shape)}")
-    data = WindowData.from_windows(windows, episode_ids)
+    data = WindowSet.from_windows(windows, episode_ids)
     return train_on_data(data, layout, cfg, dt=cfg.dt if cfg.dt is not None else dt, progress=progress,
                          callback=callback)
 
@@ -653,6 +468,6 @@ def train(cfg: TrainConfig, progress: bool = True, callback: Callback | None = N
     return result.path
 
 
-__all__ = ["RESUME_FREE_FIELDS", "TrainConfig", "TrainResult", "WindowData", "learning_rate",
+__all__ = ["RESUME_FREE_FIELDS", "TrainConfig", "TrainResult", "WindowSet", "learning_rate",
            "load_dataset_windows", "parse_train_config", "split_windows", "train", "train_on_data",
            "train_on_windows"]

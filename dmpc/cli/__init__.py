@@ -30,6 +30,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "finetune": ("dmpc.cli.finetune", "finetune the prior by reward-weighted denoising on its own rollouts"),
 }
 _REGISTERED: dict[str, tuple[ArgsBuilder, Handler]] = {}
+_ARGV: list[str] = []
 
 
 def command(name: str, help: str, args: ArgsBuilder) -> Callable[[Handler], Handler]:
@@ -48,6 +49,11 @@ def console() -> Any:
     from rich.console import Console
 
     return Console(width=None if sys.stdout.isatty() else 160)
+
+
+def current_argv() -> list[str]:
+    """The arguments :func:`main` is parsing (for a builder whose flags depend on another flag)."""
+    return list(_ARGV)
 
 
 def _load(name: str) -> tuple[ArgsBuilder, Handler]:
@@ -78,6 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = "--debug" in argv  # accepted anywhere on the line, not only before the subcommand
     argv = [a for a in argv if a != "--debug"]
     name = _chosen(argv)
+    _ARGV[:] = argv
     parser = build_parser(only=name or "")
     args, extra = parser.parse_known_args(argv)
     args.debug = debug

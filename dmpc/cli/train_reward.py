@@ -17,11 +17,13 @@ def _args(p: argparse.ArgumentParser) -> None:
 @command("train-reward", "train a neural reward model f(tau_k, k) on dataset labels (base height, energy, "
                          "foot clearance)", _args)
 def _train_reward(args: argparse.Namespace) -> int:
-    from dmpc.apps.train_reward import RewardModelConfig, format_metrics, load_reward_model, train_reward_model
+    from dmpc.apps.train_reward import RewardModelConfig, format_metrics, train_reward_model
+    from dmpc.io.reward_model import load_reward_model
 
     cfg = RewardModelConfig(**config_values(args, RewardModelConfig))
     path = train_reward_model(cfg)
     if not cfg.progress:
-        print(format_metrics(cfg.label, load_reward_model(path).metrics))
+        loaded = load_reward_model(path)
+        print(format_metrics(cfg.label, loaded.metrics, str(loaded.meta.get("label", {}).get("units", ""))))
     print(f"reward model: {path}")
     return 0

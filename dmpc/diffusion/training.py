@@ -1,4 +1,4 @@
-"""The x0-prediction denoising loss and a small training loop (used by toys and tests).
+"""The x0-prediction denoising loss, the optimizer step and EMA every trainer shares, and a small loop.
 
 Loss (the paper's denoising objective, optionally reward-weighted), computed in normalized space:
 
@@ -59,6 +59,25 @@ def x0_loss(
     return per_sample.mean()
 
 
+def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Sequence[torch.nn.Parameter],
+                   grad_clip: float | None) -> None:
+    """One AdamW-style step: zero the gradients, backpropagate ``loss``, clip the norm, step."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if grad_clip is not None:
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    opt.step()
+
+
+@torch.no_grad()
+def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float) -> None:
+    """ema <- decay * ema + (1 - decay) * model (parameters); buffers are copied."""
+    for pe, pm in zip(ema.parameters(), model.parameters(), strict=True):
+        pe.lerp_(pm.detach(), 1.0 - decay)
+    for be, bm in zip(ema.buffers(), model.buffers(), strict=True):
+        be.copy_(bm)
+
+
 def fit(
     wrapper: DenoiserWrapper,
     scheduler: DDPMScheduler | DDIMScheduler,
@@ -103,11 +122,7 @@ def fit(
         idx = torch.randint(0, n, (batch_size,), device=device, generator=generator)  # with replacement
         loss = x0_loss(wrapper, scheduler, data[idx], None if weights is None else weights[idx], generator,
                        cond_idx=cond_idx)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if grad_clip is not None:
-            torch.nn.utils.clip_grad_norm_(params, grad_clip)
-        opt.step()
+        optimizer_step(opt, loss, params, grad_clip)
         if sched is not None:
             sched.step()
         value = float(loss.detach())

@@ -25,11 +25,8 @@ so a reader never sees a half-written file; a JSON whose weights hash does not m
 
 from __future__ import annotations
 
-import datetime as _dt
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -40,10 +37,12 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from torch import nn
 
+from dmpc.device import resolve_device
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.normalizer import Normalizer
 from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler, scheduler_from_config
 from dmpc.errors import DmpcError
+from dmpc.io.files import atomic_write_bytes, utc_now
 from dmpc.layout import Layout
 from dmpc.models import build_model
 
@@ -53,63 +52,7 @@ FOLDER_STEM = "checkpoint"
 _SUFFIXES = (".safetensors", ".json")
 
 
-# -- small helpers shared with dmpc.apps.train ------------------------------------------------------
-def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    """'auto' -> cuda if available else cpu; otherwise the named device (checked to exist)."""
-    if isinstance(device, torch.device):
-        dev = device
-    elif device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
-        try:
-            dev = torch.device(device)
-        except (RuntimeError, TypeError):
-            raise DmpcError(f"device: unknown device {device!r}; use 'auto', 'cpu', 'cuda' or 'cuda:N'") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise DmpcError(f"device: '{device}' requested but CUDA is not available")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise DmpcError(f"device: '{device}' requested but only {torch.cuda.device_count()} CUDA device(s)")
-    return dev
-
-
-def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            while block := f.read(chunk):
-                h.update(block)
-    except FileNotFoundError:
-        raise DmpcError(f"file not found: {path}") from None
-    return h.hexdigest()
-
-
-def json_sha256(data: Any) -> str:
-    """sha256 of the canonical JSON of ``data`` (sorted keys, no spaces)."""
-    text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def utc_now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file next to ``path``, fsync it, then ``os.replace`` it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
+# -- safetensors helpers (checkpoints, reward models, resumable state) --------------------------------
 def state_tensors(module: nn.Module, prefix: str) -> dict[str, torch.Tensor]:
     """The module's state dict as contiguous CPU tensors named ``prefix.<key>`` (ready for safetensors)."""
     return {f"{prefix}.{k}": v.detach().to("cpu", copy=True).contiguous() for k, v in module.state_dict().items()}
@@ -449,7 +392,6 @@ __all__ = [
     "LoadedCheckpoint",
     "check_layout",
     "checkpoint_paths",
-    "file_sha256",
     "layout_differences",
     "load_checkpoint",
     "read_metadata",

@@ -693,6 +693,16 @@ class Dataset:
         return _maybe_torch(data[starts[:, None] + np.arange(horizon)[None, :]], as_torch)
 
 
+def dataset_dt(ds: Any) -> float | None:
+    """The control period a dataset records (``env_config.control_dt``, or ``dt``), or None."""
+    for source in (getattr(ds, "env_config", {}) or {}, getattr(ds, "meta", {}) or {}):
+        for key in ("control_dt", "dt"):
+            value = source.get(key) if isinstance(source, dict) else None
+            if isinstance(value, int | float) and not isinstance(value, bool) and value > 0:
+                return float(value)
+    return None
+
+
 def _maybe_torch(arr: np.ndarray, as_torch: bool) -> Any:
     if not as_torch:
         return arr

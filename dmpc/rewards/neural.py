@@ -28,8 +28,8 @@ class NeuralReward:
 
     def __init__(self, ctx: BuildContext, *, checkpoint: str, target: float | None = None,
                  scale: float = 1.0) -> None:
-        from dmpc.apps.train_reward import load_reward_model, resolve_reward_model_path
         from dmpc.io.checkpoint import layout_differences
+        from dmpc.io.reward_model import load_reward_model, resolve_reward_model_path
 
         t = self.name
         if not math.isfinite(scale):

@@ -1,22 +1,51 @@
-"""Go2-class quadruped: MJCF model, constants, env, randomization, scripted demonstrator.
+"""Go2-class quadruped: MJCF model, constants, env, randomization, scripted demonstrator, and its entry.
 
-Importing this package registers the gymnasium id ``dmpc/Go2-v0``
-(``gymnasium.make("dmpc/Go2-v0", terrain="rough")``; without importing it first, use
-``gymnasium.make("dmpc.robots.go2:dmpc/Go2-v0")``). ``Go2Env``, ``Go2VecEnv``, ``Go2Config``,
-``Demonstrator`` and ``layout`` are importable from here (loaded on first access).
+Everything dmpc knows about the Go2 lives in this folder; :data:`ROBOT` below is its one registry
+entry. The gymnasium id ``dmpc/Go2-v0`` is registered when :mod:`dmpc.robots.go2.env` is imported
+(``gymnasium.make("dmpc.robots.go2.env:dmpc/Go2-v0", terrain="rough")``), and by importing this
+package once gymnasium is loaded. ``Go2Env``, ``Go2VecEnv``, ``Go2Config``, ``Demonstrator`` and
+``layout`` are importable from here (loaded on first access, so listing robots imports no MuJoCo).
 """
 
 from __future__ import annotations
 
 import importlib
+import sys
 from typing import Any
 
-import gymnasium
+from dmpc.assets import ASSETS
+from dmpc.robots import RobotEntry, register_robot
 
 GYM_ID = "dmpc/Go2-v0"
 
-if GYM_ID not in gymnasium.registry:
-    gymnasium.register(id=GYM_ID, entry_point="dmpc.robots.go2.env:Go2Env")
+ROBOT = RobotEntry(
+    name="go2",
+    description="Go2-class quadruped (12 joints, PD position control at 50 Hz) in MuJoCo",
+    env="dmpc.robots.go2.env:Go2Env",
+    vec_env="dmpc.robots.go2.env:Go2VecEnv",
+    config="dmpc.robots.go2.env:Go2Config",
+    layout="dmpc.robots.go2.constants:layout",
+    checkpoint=ASSETS / "go2_walk",
+    recipe="dmpc.robots.go2.recipe:Go2Recipe",
+    reward_labels="dmpc.robots.go2.labels:reward_labels",
+    metrics="dmpc.robots.go2.metrics:Go2Metrics",
+    finetune_return="dmpc.robots.go2.returns:tracking_return",
+    render="dmpc.robots.go2.render:render_episode",
+    gym_id=GYM_ID,
+)
+register_robot(ROBOT)
+
+
+def register_gym_id() -> None:
+    """Register ``dmpc/Go2-v0`` with gymnasium (idempotent)."""
+    import gymnasium
+
+    if GYM_ID not in gymnasium.registry:
+        gymnasium.register(id=GYM_ID, entry_point="dmpc.robots.go2.env:Go2Env")
+
+
+if "gymnasium" in sys.modules:
+    register_gym_id()
 
 _LAZY = {
     "Go2Env": "dmpc.robots.go2.env",
@@ -27,7 +56,7 @@ _LAZY = {
     "layout": "dmpc.robots.go2.constants",
 }
 
-__all__ = ["GYM_ID", *_LAZY]
+__all__ = ["GYM_ID", "ROBOT", "register_gym_id", *_LAZY]
 
 
 def __getattr__(name: str) -> Any:
