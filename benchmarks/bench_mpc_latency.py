@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper
+from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, Scheduler
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout, Trajectory
 from dmpc.mpc import MPCController
@@ -80,18 +80,18 @@ class Setup:
     """Everything a config run needs, independent of the config."""
 
     wrapper: DenoiserWrapper
-    train_scheduler: DDPMScheduler | DDIMScheduler
+    train_scheduler: Scheduler
     layout: Layout
     horizon: int
     dt: float
-    make_sampler: Callable[[DDPMScheduler | DDIMScheduler], Any]
+    make_sampler: Callable[[Scheduler], Any]
     initial_state: Callable[[int], torch.Tensor]  # E -> (E, S)
     next_state: Callable[[MPCController, torch.Tensor, torch.Tensor, int], torch.Tensor]  # ctrl, s, a, t -> s'
     command: Callable[[int, torch.Tensor], tuple[torch.Tensor, torch.Tensor | None]]  # t, s -> (s, command)
     command_field: str | None
 
 
-def inference_scheduler(train: DDPMScheduler | DDIMScheduler, ddim_steps: int | None) -> DDPMScheduler | DDIMScheduler:
+def inference_scheduler(train: Scheduler, ddim_steps: int | None) -> Scheduler:
     if ddim_steps is None:
         return train
     cfg = train.to_config()
@@ -138,7 +138,7 @@ def toy_setup(args: argparse.Namespace, device: torch.device) -> Setup:
     goals = torch.tensor([[1.5, -1.0], [-1.0, 1.0], [0.0, -1.5], [1.0, 1.0]], device=device)
     system = PointMass()
 
-    def make_sampler(scheduler: DDPMScheduler | DDIMScheduler) -> DiffusionSampler:
+    def make_sampler(scheduler: Scheduler) -> DiffusionSampler:
         return DiffusionSampler(wrapper, scheduler, CompositeReward([("goal", 1.0, goal_reward)]), None, layout, DT,
                                 n_candidates=N, guidance=True, guidance_scale=args.guidance_scale)
 
@@ -181,7 +181,7 @@ def checkpoint_setup(args: argparse.Namespace, device: torch.device) -> Setup:
                         f"command field), got {args.commands!r}")
     mean_state = ckpt.wrapper.normalizer.offset[state_idx].to(device)
 
-    def make_sampler(scheduler: DDPMScheduler | DDIMScheduler) -> DiffusionSampler:
+    def make_sampler(scheduler: Scheduler) -> DiffusionSampler:
         return DiffusionSampler(ckpt.wrapper, scheduler, objective.reward, objective.constraints, layout, dt,
                                 n_candidates=args.candidates or planner.n_candidates, guidance=planner.guidance,
                                 guidance_scale=planner.guidance_scale, projection=planner.projection)

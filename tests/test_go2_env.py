@@ -16,7 +16,7 @@ from dmpc.robots.go2 import randomization as R
 from dmpc.robots.go2.env import Go2Config, Go2Env, PushConfig
 from dmpc.robots.go2.randomization import FRICTION_FLOOR, RandomizationConfig
 
-ROBOTS = dmpc.robots.names()
+ROBOTS = ["go2"]  # Go2-specific checks; tests/test_robots.py runs the generic ones over every robot
 
 
 def _steps(env: Go2Env, n: int, action: np.ndarray | None = None) -> list[tuple]:

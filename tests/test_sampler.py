@@ -10,7 +10,16 @@ import pytest
 import torch
 
 from dmpc.constraints.base import ConstraintSet
-from dmpc.diffusion import DDIMScheduler, DDPMScheduler, Denoiser, DenoiserWrapper, MLPDenoiser, Normalizer, fit
+from dmpc.diffusion import (
+    DDIMScheduler,
+    DDPMScheduler,
+    Denoiser,
+    DenoiserWrapper,
+    MLPDenoiser,
+    Normalizer,
+    Scheduler,
+    fit,
+)
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout, Trajectory
 from dmpc.robots.point_mass import DT, PointMass, generate_dataset, point_mass_layout
@@ -100,7 +109,7 @@ def toy() -> Iterator[Toy]:
     torch.set_num_threads(threads)
 
 
-def make(toy: Toy, scheduler: DDPMScheduler | DDIMScheduler | None = None, reward: object = None,
+def make(toy: Toy, scheduler: Scheduler | None = None, reward: object = None,
          constraints: ConstraintSet | None = None, **kw: object) -> DiffusionSampler:
     return DiffusionSampler(toy.wrapper, scheduler or DDPMScheduler(K), reward or GoalReward(), constraints,
                             toy.layout, DT, **kw)  # type: ignore[arg-type]
@@ -116,7 +125,7 @@ def gen(seed: int) -> torch.Generator:
 
 # -- quality of the prior and DDIM ---------------------------------------------------------------
 @pytest.mark.parametrize("scheduler", [DDPMScheduler(K), DDIMScheduler(K, 3)], ids=["ddpm10", "ddim3"])
-def test_samples_follow_the_dynamics(toy: Toy, scheduler: DDPMScheduler | DDIMScheduler) -> None:
+def test_samples_follow_the_dynamics(toy: Toy, scheduler: Scheduler) -> None:
     res = make(toy, scheduler, n_candidates=32, guidance=False).plan(s0_batch(toy, 4), generator=gen(3))
     assert res.steps == scheduler.num_inference_steps
     sampled = toy.system.dynamics_residual(res.candidates.flatten(0, 1)).mean()
@@ -228,7 +237,7 @@ def test_ranking_returns_the_best_candidate(toy: Toy) -> None:
     (DDIMScheduler(K, 3), 0, [10, 7, 3]),
     (DDIMScheduler(K, 3), 1, [7, 3]),
 ])
-def test_warm_start_runs_the_remaining_steps(toy: Toy, scheduler: DDPMScheduler | DDIMScheduler, m: int,
+def test_warm_start_runs_the_remaining_steps(toy: Toy, scheduler: Scheduler, m: int,
                                              expected: list[int]) -> None:
     smp = make(toy, scheduler, n_candidates=4)
     s0 = s0_batch(toy, 2)

@@ -1,4 +1,4 @@
-"""DDPM / DDIM schedulers: the schedule, the forward process, the reverse step and the warm-start steps."""
+"""Schedulers: a contract every scheduler's tests subclass, then DDPM- and DDIM-specific math."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from dmpc.diffusion import DDIMScheduler, DDPMScheduler, make_betas, scheduler_from_config
+from dmpc.diffusion import DDIMScheduler, DDPMScheduler, Scheduler, make_betas, scheduler_from_config
 from dmpc.errors import DmpcError
 
 
@@ -28,28 +28,99 @@ def test_alphas_cumprod_is_monotone_from_one_to_noise(schedule: str, K: int) -> 
         assert float(abar[-1]) < 1e-3  # the chain ends (almost) at pure noise
 
 
-def test_timesteps_descend_and_end_at_zero() -> None:
-    ddpm = DDPMScheduler(10)
-    assert ddpm.timesteps.tolist() == list(range(10, 0, -1)) and ddpm.num_inference_steps == 10
-    assert [ddpm.prev_timestep(k) for k in range(10, 0, -1)] == list(range(9, -1, -1))
-    ddim = DDIMScheduler(10, 3)
-    assert ddim.timesteps.tolist() == [10, 7, 3] and ddim.num_inference_steps == 3
-    assert [ddim.prev_timestep(k) for k in (10, 7, 3)] == [7, 3, 0]
-    for K, n in [(10, 1), (10, 10), (100, 7), (7, 6)]:
-        ts = DDIMScheduler(K, n).timesteps.tolist()
-        assert len(ts) == n and ts[0] == K and ts[-1] >= 1
-        assert all(a > b for a, b in zip(ts, ts[1:], strict=False))
+class SchedulerContract:
+    """What every scheduler must do; each scheduler's tests subclass this and set :meth:`make`."""
 
+    def make(self) -> Scheduler:
+        raise NotImplementedError
 
-def test_timesteps_from_skips_m_of_the_steps() -> None:
-    ddpm = DDPMScheduler(10)
-    assert ddpm.timesteps_from(0) == list(range(10, 0, -1))
-    assert ddpm.timesteps_from(7) == [3, 2, 1]  # the paper: K = 10, m = 7 -> 3 steps
-    assert ddpm.timesteps_from(9) == [1]
-    assert DDIMScheduler(10, 3).timesteps_from(1) == [7, 3]
-    for bad in (-1, 10, 1.5, True):
+    def test_is_a_scheduler(self) -> None:
+        assert isinstance(self.make(), Scheduler)
+
+    def test_timesteps_descend_within_1_to_K_and_end_at_zero(self) -> None:
+        s = self.make()
+        ts = s.timesteps.tolist()
+        assert ts == sorted(set(ts), reverse=True) and ts[0] == s.num_train_steps and ts[-1] >= 1
+        assert len(ts) == s.num_inference_steps and s.prev_timestep(ts[-1]) == 0
+        assert [s.prev_timestep(k) for k in ts[:-1]] == ts[1:]
+
+    def test_timesteps_from_drops_the_first_m(self) -> None:
+        s = self.make()
+        ts = s.timesteps.tolist()
+        for m in range(len(ts)):
+            assert s.timesteps_from(m) == ts[m:]
         with pytest.raises(DmpcError, match="skip_steps"):
-            ddpm.timesteps_from(bad)  # type: ignore[arg-type]
+            s.timesteps_from(len(ts))
+
+    def test_add_noise_matches_the_closed_form(self) -> None:
+        s = self.make()
+        x0, eps = torch.randn(5, 4, 3, generator=gen(0)), torch.randn(5, 4, 3, generator=gen(1))
+        for k in (0, 1, s.num_train_steps):
+            a = float(s.alphas_cumprod[k])
+            torch.testing.assert_close(s.add_noise(x0, eps, k), math.sqrt(a) * x0 + math.sqrt(1 - a) * eps)
+
+    def test_the_last_step_lands_on_the_x0_prediction(self) -> None:
+        s = self.make()
+        x0 = torch.randn(4, 6, 2, generator=gen(2))
+        last = s.timesteps.tolist()[-1]
+        x_k = s.add_noise(x0, torch.randn(4, 6, 2, generator=gen(3)), last)
+        if s.posterior_variance(last) == 0.0 or getattr(s, "eta", 1.0) == 0.0:
+            torch.testing.assert_close(s.step(x0, last, x_k, gen(4)), x0)
+
+    def test_steps_are_deterministic_with_a_generator(self) -> None:
+        s = self.make()
+        k = s.timesteps.tolist()[0]
+        x0, x_k = torch.randn(2, 3, 4, generator=gen(14)), torch.randn(2, 3, 4, generator=gen(15))
+        assert torch.equal(s.step(x0, k, x_k, gen(16)), s.step(x0, k, x_k, gen(16)))
+
+    def test_config_round_trip(self) -> None:
+        s = self.make()
+        t = scheduler_from_config(s.to_config())
+        assert type(t) is type(s) and t.timesteps.tolist() == s.timesteps.tolist()
+        torch.testing.assert_close(t.alphas_cumprod, s.alphas_cumprod)
+
+    def test_set_timesteps_refuses_a_bad_list(self) -> None:
+        s = self.make()
+        for bad in ([], [1, 2], [s.num_train_steps + 1], [3, 3]):
+            with pytest.raises(DmpcError, match="timesteps must be"):
+                s.set_timesteps(bad)
+
+    def test_an_unknown_step_is_a_user_error(self) -> None:
+        s = self.make()
+        missing = next(k for k in range(1, s.num_train_steps + 2) if k not in s.timesteps.tolist())
+        with pytest.raises(DmpcError, match="not one of"):
+            s.step(torch.zeros(1, 1, 1), missing, torch.zeros(1, 1, 1))
+
+
+class TestDDPM(SchedulerContract):
+    def make(self) -> Scheduler:
+        return DDPMScheduler(10)
+
+    def test_timesteps_are_every_step(self) -> None:
+        s = self.make()
+        assert s.timesteps.tolist() == list(range(10, 0, -1))
+        assert s.timesteps_from(7) == [3, 2, 1]  # the paper: K = 10, m = 7 -> 3 steps
+
+    def test_another_generator_draws_other_noise(self) -> None:
+        s = self.make()
+        x0, x_k = torch.randn(2, 3, 4, generator=gen(14)), torch.randn(2, 3, 4, generator=gen(15))
+        assert not torch.equal(s.step(x0, 5, x_k, gen(16)), s.step(x0, 5, x_k, gen(17)))
+
+
+class TestDDIM(SchedulerContract):
+    def make(self) -> Scheduler:
+        return DDIMScheduler(10, 3)
+
+    def test_trailing_spacing(self) -> None:
+        assert self.make().timesteps.tolist() == [10, 7, 3]
+        for K, n in [(10, 1), (10, 10), (100, 7), (7, 6)]:
+            ts = DDIMScheduler(K, n).timesteps.tolist()
+            assert len(ts) == n and ts[0] == K and ts[-1] >= 1
+
+
+class TestDDIMStochastic(SchedulerContract):
+    def make(self) -> Scheduler:
+        return DDIMScheduler(20, 4, eta=0.5)
 
 
 def test_add_noise_matches_the_closed_form() -> None:
@@ -121,13 +192,6 @@ def test_ddim_eta1_full_steps_equals_ddpm() -> None:
         torch.testing.assert_close(ddim.step(x0, k, x_k, gen(13)), ddpm.step(x0, k, x_k, gen(13)))
 
 
-def test_steps_are_deterministic_with_a_generator() -> None:
-    s = DDPMScheduler(10)
-    x0, x_k = torch.randn(2, 3, 4, generator=gen(14)), torch.randn(2, 3, 4, generator=gen(15))
-    assert torch.equal(s.step(x0, 5, x_k, gen(16)), s.step(x0, 5, x_k, gen(16)))
-    assert not torch.equal(s.step(x0, 5, x_k, gen(16)), s.step(x0, 5, x_k, gen(17)))
-
-
 def test_clip_sample_clamps_the_x0_prediction() -> None:
     s = DDPMScheduler(10, clip_sample=1.0)
     x0 = torch.full((1, 2, 2), 5.0)
@@ -142,16 +206,9 @@ def test_training_steps_cover_1_to_K() -> None:
     assert set(k.tolist()) == set(range(1, 11))
 
 
-def test_config_round_trip() -> None:
-    for s in (DDPMScheduler(12, "linear"), DDIMScheduler(20, 4, eta=0.5)):
-        t = scheduler_from_config(s.to_config())
-        assert type(t) is type(s) and t.timesteps.tolist() == s.timesteps.tolist()
-        torch.testing.assert_close(t.alphas_cumprod, s.alphas_cumprod)
+def test_bad_arguments_are_user_errors() -> None:
     with pytest.raises(DmpcError, match="unknown scheduler"):
         scheduler_from_config({"class": "DDPMSchedular"})
-
-
-def test_bad_arguments_are_user_errors() -> None:
     with pytest.raises(DmpcError, match="did you mean 'cosine'"):
         DDPMScheduler(10, "cosin")
     with pytest.raises(DmpcError, match="positive integer"):

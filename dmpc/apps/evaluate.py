@@ -339,12 +339,12 @@ def check_env(task: Task) -> None:
         raise DmpcError(f"env: {exc}") from None
 
 
-def run_one(task: Task, out: Path, overrides: list[str] | None = None, *, live: bool = False,
-            video: bool = False) -> EpisodeSummary:
+def run_one(task: Task, out: Path, overrides: list[str] | None = None, *,
+            on_tick: Callable[[dict[str, Any]], None] | None = None, video: bool = False) -> EpisodeSummary:
     """Load the planner for ``task`` and run its episodes into ``out``; returns the EpisodeSummary.
 
-    ``live`` shows the terminal view; ``video`` also renders a clip of one episode (robots whose entry
-    has a ``render``).
+    ``on_tick`` is called every control tick (a live view); ``video`` also renders a clip of one
+    episode (robots whose entry has a ``render``).
     """
     loaded = load_task_checkpoint(task, task.spec.planner.device)
     planner = build_planner(task, loaded)
@@ -355,13 +355,7 @@ def run_one(task: Task, out: Path, overrides: list[str] | None = None, *, live: 
     def factory(env_cfg: dict[str, Any]) -> Any:
         return robots.make(task.spec.robot, env_cfg)
 
-    if live:
-        from dmpc.cli.live import LiveView
-
-        with LiveView(task.spec.name, task.spec.run.episodes) as view:
-            summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides, on_tick=view.update)
-    else:
-        summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides)
+    summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides, on_tick=on_tick)
     if video:
         render_video(task, planner, out / "episode0.mp4")
     return summary

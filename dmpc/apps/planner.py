@@ -17,7 +17,7 @@ import torch
 from dmpc import robots
 from dmpc.assets import ASSETS
 from dmpc.device import resolve_device
-from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
+from dmpc.diffusion.schedulers import DDIMScheduler, Scheduler
 from dmpc.errors import DmpcError
 from dmpc.io.checkpoint import LoadedCheckpoint, check_layout, checkpoint_paths, load_checkpoint
 from dmpc.layout import Layout
@@ -53,7 +53,7 @@ def load_task_checkpoint(task: Task, device: str | torch.device = "auto") -> Loa
     return loaded
 
 
-def make_scheduler(task: Task, loaded: LoadedCheckpoint) -> DDPMScheduler | DDIMScheduler:
+def make_scheduler(task: Task, loaded: LoadedCheckpoint) -> Scheduler:
     """The inference scheduler: the checkpoint's DDPM, or DDIM over its K training steps."""
     train = loaded.scheduler()
     p = task.spec.planner

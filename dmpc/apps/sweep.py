@@ -147,7 +147,7 @@ def hydra_job(cfg: Any) -> float | None:
         if task_digest(task.config) != digest:
             raise DmpcError(f"{Path(plan['task_file']).name} changed while the sweep ran; run it again")
         atomic_write_text(out / "task.sha256", digest + "\n")
-        summary = run_one(task, out, combo, live=False, video=task.spec.run.video)
+        summary = run_one(task, out, combo, video=task.spec.run.video)
     except DmpcError as exc:
         atomic_write_text(out / "error.txt", str(exc) + "\n")
         print(f"dmpc run: {out.name}: error: {exc}", file=sys.stderr)

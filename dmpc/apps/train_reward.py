@@ -55,7 +55,7 @@ from dmpc import robots
 from dmpc.apps.progress import ProgressView
 from dmpc.device import resolve_device
 from dmpc.diffusion.normalizer import Normalizer
-from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler, scheduler_from_config
+from dmpc.diffusion.schedulers import DDPMScheduler, Scheduler, scheduler_from_config
 from dmpc.diffusion.training import optimizer_step
 from dmpc.errors import DmpcError, unknown
 from dmpc.io.checkpoint import layout_differences, read_metadata
@@ -179,7 +179,7 @@ class RewardTrainResult:
     history: list[dict[str, float]] = field(default_factory=list)
 
 
-def _noised(model: RewardModel, scheduler: DDPMScheduler | DDIMScheduler, tau: torch.Tensor, k: torch.Tensor,
+def _noised(model: RewardModel, scheduler: Scheduler, tau: torch.Tensor, k: torch.Tensor,
             generator: torch.Generator | None) -> torch.Tensor:
     """(B, L, D) physical windows -> their normalized x_k (first state clean when the model says so)."""
     x0 = model.normalizer.normalize(tau)
@@ -192,7 +192,7 @@ def _noised(model: RewardModel, scheduler: DDPMScheduler | DDIMScheduler, tau: t
 
 
 @torch.no_grad()
-def evaluate(model: RewardModel, scheduler: DDPMScheduler | DDIMScheduler, windows: torch.Tensor,
+def evaluate(model: RewardModel, scheduler: Scheduler, windows: torch.Tensor,
              labels: torch.Tensor, seed: int = 0, batch_size: int = 1024) -> dict[str, Any]:
     """Held-out metrics in label units: ``clean`` (k = 0), ``noisy`` (all k pooled) and ``per_k``."""
     was = model.training
@@ -221,7 +221,7 @@ def fit_reward_model(
     windows: torch.Tensor | Any,
     labels: torch.Tensor,
     layout: Layout,
-    scheduler: DDPMScheduler | DDIMScheduler,
+    scheduler: Scheduler,
     *,
     episode_ids: torch.Tensor | None = None,
     normalizer: Normalizer | None = None,
@@ -385,7 +385,7 @@ def train_reward_model(cfg: RewardModelConfig) -> Path:
                 raise DmpcError(f"{key}: {mine!r} differs from the prior's {theirs!r} (the noise levels would "
                                 f"not match the sampler's)")
         train_sched = scheduler_from_config(sched_cfg)
-        scheduler: DDPMScheduler | DDIMScheduler = DDPMScheduler(
+        scheduler: Scheduler = DDPMScheduler(
             train_sched.num_train_steps, train_sched.beta_schedule, beta_start=train_sched.beta_start,
             beta_end=train_sched.beta_end)
     else:

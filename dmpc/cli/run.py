@@ -37,8 +37,14 @@ def _run(args: argparse.Namespace) -> int:
         return _sweep(args)
     task = load_task(args.task, args.overrides, allow_env=args.allow_env)
     out = args.out or default_out(task.spec.name, task.spec.run.output_dir)
-    summary = run_one(task, out, args.overrides, live=args.live and task.spec.run.live and sys.stdout.isatty(),
-                      video=args.video or task.spec.run.video)
+    video = args.video or task.spec.run.video
+    if args.live and task.spec.run.live and sys.stdout.isatty():
+        from dmpc.cli.live import LiveView
+
+        with LiveView(task.spec.name, task.spec.run.episodes) as view:
+            summary = run_one(task, out, args.overrides, on_tick=view.update, video=video)
+    else:
+        summary = run_one(task, out, args.overrides, video=video)
     print_summary(summary, out, task.spec.robot)
     return 0
 

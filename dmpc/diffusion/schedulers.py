@@ -22,6 +22,7 @@ and only the remaining ``num_inference_steps - m`` steps run (the paper: K = 10,
 
 from __future__ import annotations
 
+import abc
 import math
 from typing import Any, Literal
 
@@ -73,8 +74,12 @@ def make_betas(
     return torch.cat([torch.zeros(1, dtype=torch.float64), betas])
 
 
-class _NoiseSchedule:
-    """The forward-process math both schedulers share (alphas, add_noise, posterior, timesteps)."""
+class Scheduler(abc.ABC):
+    """The base of every scheduler: the forward-process math (alphas, ``add_noise``, posterior), the
+    reverse steps it visits (``set_timesteps``, ``timesteps_from``), one reverse ``step`` and
+    ``to_config``. A new scheduler subclasses it, calls ``set_timesteps`` in ``__init__`` and implements
+    ``step`` and ``to_config`` (and registers in :data:`SCHEDULERS` to be rebuilt from a checkpoint).
+    """
 
     num_train_steps: int
     timesteps: torch.Tensor  # (n,) long, descending
@@ -96,8 +101,11 @@ class _NoiseSchedule:
         self._abar_cache: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
         self._prev: dict[int, int] = {}
 
-    def _set_timesteps(self, steps: list[int]) -> None:
-        self._timesteps = steps
+    def set_timesteps(self, steps: list[int]) -> None:
+        """The descending steps a full reverse run visits (it ends at x_0 after the last)."""
+        if not steps or any(not 1 <= k <= self.num_train_steps for k in steps) or steps != sorted(set(steps))[::-1]:
+            raise DmpcError(f"timesteps must be distinct, descending and in 1..{self.num_train_steps}, got {steps}")
+        self._timesteps = list(steps)
         self.timesteps = torch.tensor(steps, dtype=torch.long)
         self._prev = {k: (steps[i + 1] if i + 1 < len(steps) else 0) for i, k in enumerate(steps)}
 
@@ -188,12 +196,17 @@ class _NoiseSchedule:
             raise DmpcError(f"step {k} is not one of this scheduler's timesteps {self._timesteps}")
         return k
 
+    @abc.abstractmethod
+    def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """One reverse step from ``k`` to ``prev_timestep(k)``: (B, L, W) normalized x0_pred and x_k -> x."""
+
+    @abc.abstractmethod
     def to_config(self) -> dict[str, Any]:
         """JSON-serializable constructor arguments plus the class name (see ``scheduler_from_config``)."""
-        raise NotImplementedError
 
 
-class DDPMScheduler(_NoiseSchedule):
+class DDPMScheduler(Scheduler):
     """Ancestral DDPM sampling over all K steps: x_{k-1} ~ q(x_{k-1} | x_k, x0_pred).
 
     ``timesteps`` = [K, K-1, ..., 1]; each step draws fresh noise with variance Sigma_k =
@@ -203,7 +216,7 @@ class DDPMScheduler(_NoiseSchedule):
     def __init__(self, num_steps: int = 10, beta_schedule: str = "cosine", *, beta_start: float | None = None,
                  beta_end: float | None = None, clip_sample: float | None = None) -> None:
         super().__init__(num_steps, beta_schedule, beta_start, beta_end, clip_sample)
-        self._set_timesteps(list(range(num_steps, 0, -1)))
+        self.set_timesteps(list(range(num_steps, 0, -1)))
 
     def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
@@ -223,7 +236,7 @@ class DDPMScheduler(_NoiseSchedule):
         return f"DDPMScheduler(num_steps={self.num_train_steps}, beta_schedule='{self.beta_schedule}')"
 
 
-class DDIMScheduler(_NoiseSchedule):
+class DDIMScheduler(Scheduler):
     """DDIM over a strided subset of the K training steps (deterministic when ``eta = 0``).
 
     ``timesteps`` = round(linspace(K, 0, n + 1))[:-1] ("trailing" spacing, so the run starts at
@@ -247,7 +260,7 @@ class DDIMScheduler(_NoiseSchedule):
             raise DmpcError(f"eta must be a finite number >= 0, got {eta}")
         self.eta = float(eta)
         ratio = num_train_steps / n
-        self._set_timesteps([int(math.floor(num_train_steps - i * ratio + 0.5)) for i in range(n)])
+        self.set_timesteps([int(math.floor(num_train_steps - i * ratio + 0.5)) for i in range(n)])
 
     def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
@@ -275,17 +288,16 @@ class DDIMScheduler(_NoiseSchedule):
                 f"beta_schedule='{self.beta_schedule}')")
 
 
-Scheduler = DDPMScheduler | DDIMScheduler
-SCHEDULERS: dict[str, type[_NoiseSchedule]] = {"DDPMScheduler": DDPMScheduler, "DDIMScheduler": DDIMScheduler}
+SCHEDULERS: dict[str, type[Scheduler]] = {"DDPMScheduler": DDPMScheduler, "DDIMScheduler": DDIMScheduler}
 
 
-def scheduler_from_config(config: dict[str, Any]) -> DDPMScheduler | DDIMScheduler:
+def scheduler_from_config(config: dict[str, Any]) -> Scheduler:
     """Rebuild a scheduler from ``to_config()`` output."""
     cfg = dict(config)
     name = cfg.pop("class", None)
     if name not in SCHEDULERS:
         raise unknown("scheduler", str(name), SCHEDULERS)
     try:
-        return SCHEDULERS[name](**cfg)  # type: ignore[return-value]
+        return SCHEDULERS[name](**cfg)
     except TypeError as exc:
         raise DmpcError(f"malformed {name} config: {exc}") from None

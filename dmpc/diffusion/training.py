@@ -19,13 +19,13 @@ from collections.abc import Callable, Sequence
 import torch
 
 from dmpc.diffusion.denoiser import DenoiserWrapper
-from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
+from dmpc.diffusion.schedulers import Scheduler
 from dmpc.errors import DmpcError
 
 
 def x0_loss(
     wrapper: DenoiserWrapper,
-    scheduler: DDPMScheduler | DDIMScheduler,
+    scheduler: Scheduler,
     tau_phys: torch.Tensor,
     weights: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
@@ -80,7 +80,7 @@ def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float) -> No
 
 def fit(
     wrapper: DenoiserWrapper,
-    scheduler: DDPMScheduler | DDIMScheduler,
+    scheduler: Scheduler,
     data: torch.Tensor,
     steps: int,
     batch_size: int = 256,

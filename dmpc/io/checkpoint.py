@@ -40,7 +40,7 @@ from torch import nn
 from dmpc.device import resolve_device
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.normalizer import Normalizer
-from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler, scheduler_from_config
+from dmpc.diffusion.schedulers import Scheduler, scheduler_from_config
 from dmpc.errors import DmpcError
 from dmpc.io.files import atomic_write_bytes, utc_now
 from dmpc.layout import Layout
@@ -119,7 +119,7 @@ class CheckpointMeta:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-SchedulerLike = DDPMScheduler | DDIMScheduler | dict[str, Any]
+SchedulerLike = Scheduler | dict[str, Any]
 
 
 def _scheduler_config(scheduler: SchedulerLike) -> dict[str, Any]:
@@ -216,7 +216,7 @@ class LoadedCheckpoint:
     meta: dict[str, Any]
     paths: CheckpointPaths
 
-    def scheduler(self) -> DDPMScheduler | DDIMScheduler:
+    def scheduler(self) -> Scheduler:
         """The training scheduler, rebuilt from its config."""
         return scheduler_from_config(self.scheduler_config)
 

@@ -77,6 +77,7 @@ import h5py
 import numpy as np
 
 from dmpc.errors import DmpcError
+from dmpc.io.files import to_jsonable
 from dmpc.layout import Layout
 
 FORMAT = "dmpc.episodes"
@@ -86,29 +87,6 @@ EPISODES = "episodes"
 
 # ----------------------------------------------------------------------------------------------
 # JSON helpers
-
-
-def to_jsonable(value: Any) -> Any:
-    """``value`` with numpy arrays/scalars, tuples, Paths and pydantic models turned into JSON types."""
-    if hasattr(value, "model_dump"):
-        value = value.model_dump(mode="json")
-    if isinstance(value, Mapping):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    if isinstance(value, Path):
-        return str(value)
-    if value is None or isinstance(value, (str, int, float, bool)):
-        return value
-    raise TypeError(f"cannot store {type(value).__name__} as JSON: {value!r}")
 
 
 def _dumps(value: Any) -> str:

@@ -21,7 +21,7 @@ from safetensors.torch import save as st_save
 from dmpc.assets import REWARD_MODELS
 from dmpc.device import resolve_device
 from dmpc.diffusion.normalizer import Normalizer
-from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler, scheduler_from_config
+from dmpc.diffusion.schedulers import Scheduler, scheduler_from_config
 from dmpc.errors import DmpcError
 from dmpc.io.checkpoint import (
     CheckpointPaths,
@@ -70,7 +70,7 @@ class LoadedRewardModel:
     meta: dict[str, Any]
     paths: CheckpointPaths
 
-    def scheduler(self) -> DDPMScheduler | DDIMScheduler:
+    def scheduler(self) -> Scheduler:
         return scheduler_from_config(self.scheduler_config)
 
 
@@ -121,7 +121,7 @@ def load_reward_model(path: str | Path, device: str | torch.device = "cpu") -> L
 
 
 def save_reward_model(path: str | Path, model: RewardModel, layout: Layout,
-                      scheduler: DDPMScheduler | DDIMScheduler, *, horizon: int, dt: float, label: str,
+                      scheduler: Scheduler, *, horizon: int, dt: float, label: str,
                       metrics: dict[str, Any], extra: dict[str, Any] | None = None, units: str = "",
                       description: str = "") -> CheckpointPaths:
     """Write ``model`` as ``<path>/reward_model.{safetensors,json}`` (``path`` a folder) or ``<stem>.*``.

@@ -18,7 +18,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from dmpc.errors import DmpcError
-from dmpc.io.dataset import to_jsonable
+from dmpc.io.files import to_jsonable
 from dmpc.layout import Layout
 from dmpc.settings import Settings
 

@@ -14,7 +14,7 @@ import numpy as np
 import pydantic
 
 from dmpc.errors import DmpcError
-from dmpc.io.dataset import to_jsonable
+from dmpc.io.files import to_jsonable
 from dmpc.layout import Layout
 from dmpc.robots.recipes import DemoEpisode, merge, spec_rng
 from dmpc.settings import Settings

@@ -16,16 +16,18 @@ Importing this module registers the gymnasium id ``dmpc/PointMass-v0``.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium
 import numpy as np
+import pydantic
 import torch
 from gymnasium import spaces
 
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout
-from dmpc.robots.point_mass.dynamics import PointMass, point_mass_layout
+from dmpc.robots.point_mass.dynamics import DT, PointMass, point_mass_layout
+from dmpc.settings import Settings
 
 GYM_ID = "dmpc/PointMass-v0"
 
@@ -37,14 +39,37 @@ def _vector(value: Any, size: int, what: str) -> np.ndarray:
     return arr
 
 
+class PointMassConfig(Settings):
+    """The point-mass env's config (``env:`` of a task with ``robot: point_mass``)."""
+
+    source: ClassVar[str] = "point-mass env"
+    goal: tuple[float, float] | None = None
+    max_steps: int = pydantic.Field(200, ge=1)
+    init_range: float = pydantic.Field(1.0, ge=0.0)
+    control_dt: float = pydantic.Field(DT, gt=0.0, description="fixed by the dynamics")
+
+    @pydantic.field_validator("control_dt")
+    @classmethod
+    def _fixed(cls, v: float) -> float:
+        if abs(v - DT) > 1e-12:
+            raise ValueError(f"the point mass steps at {DT} s")
+        return v
+
+
 class PointMassEnv(gymnasium.Env[np.ndarray, np.ndarray]):
-    """Single 2-D point mass; ``info["state"]`` is the (4,) float64 state vector of the layout."""
+    """Single 2-D point mass; ``info["state"]`` is the (4,) float64 state vector of the layout.
+
+    ``PointMassEnv(config)`` takes a :class:`PointMassConfig` (or its dict), or the keywords.
+    """
 
     metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, goal: Any = None, max_steps: int = 200, init_range: float = 1.0,
                  system: PointMass | None = None) -> None:
         super().__init__()
+        if isinstance(goal, (dict, PointMassConfig)):  # the registry's env(config) form
+            cfg = PointMassConfig.coerce(goal)
+            goal, max_steps, init_range = cfg.goal, cfg.max_steps, cfg.init_range
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise DmpcError(f"point-mass env: max_steps must be a positive integer, got {max_steps!r}")
         if not (np.isfinite(init_range) and init_range >= 0):
@@ -57,6 +82,7 @@ class PointMassEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self.action_space = spaces.Box(-limit, limit, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
         self._state = np.zeros(4, dtype=np.float64)
+        self._action = np.zeros(2, dtype=np.float64)  # the force last applied (clipped)
         self._steps = 0
 
     @property
@@ -73,7 +99,7 @@ class PointMassEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return self._state.copy()
 
     def _info(self) -> dict[str, Any]:
-        info: dict[str, Any] = {"state": self._state.copy(), "steps": self._steps}
+        info: dict[str, Any] = {"state": self._state.copy(), "action": self._action.copy(), "steps": self._steps}
         if self.goal is not None:
             info["goal"] = self.goal.copy()
             info["distance"] = float(np.linalg.norm(self._state[:2] - self.goal))
@@ -93,11 +119,13 @@ class PointMassEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         else:
             pos = self.np_random.uniform(-self.init_range, self.init_range, size=2)
             self._state = np.concatenate([pos, np.zeros(2)])
+        self._action = np.zeros(2, dtype=np.float64)
         self._steps = 0
         return self._state.astype(np.float32), self._info()
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = _vector(action, 2, "action")
+        self._action = np.clip(a, -self.system.force_limit, self.system.force_limit)
         nxt = self.system.step(torch.from_numpy(self._state)[None], torch.from_numpy(a)[None])[0]
         self._state = nxt.numpy().astype(np.float64)
         self._steps += 1
