@@ -123,7 +123,7 @@ def test_short_parallel_collection_is_readable(tmp_path: Path) -> None:
     assert (result.episodes, result.written, result.skipped, result.steps) == (3, 3, 0, 150)
     ds = Dataset(path)
     assert len(ds) == 3 and ds.layout == PUCK_LAYOUT and ds.spec_indices == [0, 1, 2]
-    assert ds.env_config == {"xml": "puck", "substeps": 2}
+    assert ds.env_config == {"control_dt": 0.02, "xml": "puck", "substeps": 2}
     assert ds.meta["collect"]["seed"] == 7 and ds.meta["collect"]["recipe"] == "puck"
     ep = ds.episode(0)
     assert ep["observations"].shape == (51, 4) and ep["state"].shape == (51, 4)

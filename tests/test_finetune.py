@@ -240,14 +240,13 @@ def test_from_scratch_fits_the_normalizer_from_the_first_rollouts(tmp_path: Path
 
 
 def test_cli_refusals_exit_2_one_line() -> None:
-    import subprocess
-    import sys
+    from conftest import run_cli
 
     cases = [(("finetune", "--checkpoint", "c", "--temperature", "0"), "temperature"),
              (("finetune", "--checkpoint", "c", "--top-k", "200", "--batch-size", "100"), "top_k: 200 exceeds"),
              (("train-reward", "--dataset", "x.h5", "--label", "height"), "unknown label 'height'")]
     for args, match in cases:
-        out = subprocess.run([sys.executable, "-m", "dmpc", *args], capture_output=True, text=True, timeout=120)
+        out = run_cli(*args)
         assert out.returncode == 2, (args, out.stderr)
         assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr, out.stderr
         assert match in out.stderr and out.stderr.startswith(f"dmpc {args[0]}: error: "), out.stderr

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -80,13 +81,18 @@ def test_term_without_annotation_is_refused() -> None:
 
 
 def test_installed_package_registers_through_entry_point(tmp_path: Path, repo: Path) -> None:
-    """pip-install the example plugin package into a folder, then list it with `dmpc plugins`."""
+    """pip-install the example plugin package into a folder, then list it with `dmpc plugins`.
+
+    The package is copied first, so the build writes nothing into the checkout."""
     target = tmp_path / "site"
+    source = tmp_path / "src"
+    shutil.copytree(repo / "examples" / "dmpc-example-plugin", source,
+                    ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation", "--no-index",
-         "--target", str(target), str(repo / "examples" / "dmpc-example-plugin")],
+         "--target", str(target), str(source)],
         check=True, capture_output=True, timeout=300)
-    env = {**os.environ, "PYTHONPATH": str(target)}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(target), os.environ.get("PYTHONPATH")) if p)}
     out = subprocess.run([sys.executable, "-m", "dmpc", "plugins"], env=env, capture_output=True,
                          text=True, timeout=120)
     assert out.returncode == 0, out.stderr

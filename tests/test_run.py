@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import CliResult, run_cli
 
 from dmpc.apps.collect import collect
 from dmpc.apps.train import parse_train_config, train, train_on_windows
@@ -36,10 +34,8 @@ def tiny_go2_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def dmpc(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return subprocess.run([sys.executable, "-m", "dmpc", *args], capture_output=True, text=True, timeout=600,
-                          cwd=cwd, env=env)
+def dmpc(*args: str, cwd: Path) -> CliResult:
+    return run_cli(*args, cwd=cwd)
 
 
 def test_run_writes_summary_and_steps(tiny_go2_checkpoint: Path, tmp_path: Path) -> None:

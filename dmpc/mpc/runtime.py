@@ -255,7 +255,9 @@ class MPCController:
     def from_spec(cls, sampler: Planner, layout: Layout, spec: Any, *, mode: Mode = "lockstep", seed: int = 0,
                   command_field: str | None = "command", command_tol: float = 0.0) -> MPCController:
         """Build from a :class:`dmpc.spec.PlannerSpec` (horizon, replan_margin, cache_skip, cache_refresh,
-        refresh_every)."""
+        refresh_every). A layout without the ``command_field`` plans without command tracking."""
+        if command_field is not None and command_field not in layout.names:
+            command_field = None
         return cls(sampler, layout, spec.horizon, spec.replan_margin, spec.cache_skip, spec.cache_refresh,
                    spec.refresh_every, mode, seed, command_field=command_field, command_tol=command_tol)
 

@@ -122,7 +122,9 @@ class ScriptedRecipe:
         return self._layout
 
     def env_config(self, opts: Any) -> dict[str, Any]:
-        return merge(dict(self._config), opts.env)
+        """The recipe's env config with ``opts.env`` merged in, and the control period ``control_dt``
+        (training reads it from the dataset)."""
+        return merge({"control_dt": self.dt, **self._config}, opts.env)
 
     def validate(self, opts: Any) -> None:
         if opts.seconds < self.dt:
