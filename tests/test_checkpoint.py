@@ -31,14 +31,6 @@ LAYOUT = Layout((Field("pos", 2, "state", ("x", "y")), Field("vel", 2), Field("a
 H = 7  # model sees H + 1 = 8 steps
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():  # noqa: ANN202
-    """Tiny models run fastest (and most reproducibly) on one CPU thread, above all on a busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def _wrapper(seed: int = 0) -> tuple[DenoiserWrapper, torch.nn.Module]:
     torch.manual_seed(seed)

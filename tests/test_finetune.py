@@ -37,13 +37,6 @@ PLANNER = [f"planner.horizon={H}", "planner.replan_margin=1", f"planner.steps={K
 TINY_MLP = {"hidden": 32, "depth": 1, "emb_dim": 8}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():  # noqa: ANN202
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 # -- the weights -----------------------------------------------------------------------------
 def test_reward_weights_hand_computed() -> None:
@@ -96,7 +89,9 @@ LAYOUT = Layout((Field("base_lin_vel", 3), Field("base_ang_vel", 3), Field("comm
 
 
 def test_realized_returns_hand_computed() -> None:
-    spec = ReturnSpec(lin=1.0, yaw=0.5, alive=0.2, sigma=0.25, fall_penalty=1.0, fall_window=1)
+    from dmpc.robots.go2.returns import TrackingReturn
+
+    spec = ReturnSpec(TrackingReturn(lin=1.0, yaw=0.5, alive=0.2, sigma=0.25), fall_penalty=1.0, fall_window=1)
     rows = torch.zeros((6, LAYOUT.dim))
     rows[:, 6] = 0.5  # command vx = 0.5
     rows[:, 0] = torch.tensor([0.5, 0.5, 0.0, 0.0, 0.5, 0.5])  # vx: on, on, off, off | second segment: on, on

@@ -33,13 +33,6 @@ K = 5
 TINY = {"channels": 16, "depth": 1, "kernel_size": 3, "emb_dim": 8}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():  # noqa: ANN202
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def synthetic(n_episodes: int = 40, length: int = 30, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor,
                                                                            torch.Tensor]:

@@ -31,14 +31,6 @@ H = 7
 TINY_UNET = {"channels": 8, "channel_mults": [1, 2], "groups": 4, "emb_dim": 8}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():  # noqa: ANN202
-    """Tiny models run fastest (and most reproducibly) on one CPU thread, above all on a busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def sinusoid_windows(n_episodes: int = 24, length: int = 40, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Windows (N, H + 1, 5) of sinusoids with random amplitude, frequency and phase, and their episode ids."""

@@ -15,14 +15,6 @@ from dmpc.models.unet import TemporalUNet
 TINY = {"channels": 8, "channel_mults": (1, 2), "groups": 4, "emb_dim": 8}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():  # noqa: ANN202
-    """Tiny models run fastest (and most reproducibly) on one CPU thread, above all on a busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 @pytest.mark.parametrize("length,dim", [(1, 3), (5, 7), (12, 60), (13, 9), (33, 4)])
 @pytest.mark.parametrize("mults", [(1, 2), (1, 2, 4)])

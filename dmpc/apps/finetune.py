@@ -66,6 +66,7 @@ from dmpc.diffusion.normalizer import Normalizer
 from dmpc.diffusion.schedulers import DDPMScheduler
 from dmpc.diffusion.training import ema_update, optimizer_step, x0_loss
 from dmpc.errors import DmpcError
+from dmpc.io import run_state
 from dmpc.io.checkpoint import (
     CheckpointMeta,
     LoadedCheckpoint,
@@ -78,14 +79,6 @@ from dmpc.io.checkpoint import (
     strip_prefix,
 )
 from dmpc.io.files import atomic_write_bytes, json_sha256, utc_now
-from dmpc.io.run_state import (
-    check_same_config,
-    load_optimizer,
-    optimizer_tensors,
-    prepare_run_folder,
-    read_state,
-    write_state,
-)
 from dmpc.io.windows import WindowSet
 from dmpc.layout import Layout
 from dmpc.models import build_model, model_arguments, model_names
@@ -242,36 +235,26 @@ def reward_weights(returns: torch.Tensor, temperature: float, top_k: int) -> tor
 
 @dataclass(frozen=True)
 class ReturnSpec:
-    """How R_r of a window is scored: the robot's per-step return r_t, averaged, minus the fall penalty.
+    """How R_r of a window is scored: the robot's per-step return r_t averaged over the window, minus
+    ``fall_penalty`` when the episode fell within ``fall_window`` steps after the window's last row.
 
-    ``step_return(rows (R, W), layout) -> (R,)`` is the robot entry's ``finetune_return``; without
-    one, the Go2's velocity-tracking return with the given weights (``lin``, ``yaw``, ``alive``,
-    ``sigma``), whose defaults reproduce the Go2 env's reward.
+    ``step_return(rows (R, W), layout) -> (R,)`` is the robot entry's ``finetune_return`` built from
+    the config (for the Go2: its velocity-tracking reward, :mod:`dmpc.robots.go2.returns`).
     """
 
-    lin: float = 1.0
-    yaw: float = 0.5
-    alive: float = 0.2
-    sigma: float = 0.25
+    step_return: Callable[[torch.Tensor, Layout], torch.Tensor]
     fall_penalty: float = 1.0
     fall_window: int = 25
-    step_return: Callable[[torch.Tensor, Layout], torch.Tensor] | None = None
 
     @classmethod
     def from_config(cls, cfg: FinetuneConfig, robot: str) -> ReturnSpec:
         """The spec of a run of ``robot`` (its entry's ``finetune_return`` built from ``cfg``)."""
         make = robots.piece(robot, "finetune_return", "dmpc finetune")
-        return cls(cfg.return_lin, cfg.return_yaw, cfg.return_alive, cfg.return_sigma, cfg.fall_penalty,
-                   cfg.fall_window, make(cfg))
+        return cls(make(cfg), cfg.fall_penalty, cfg.fall_window)
 
     def row_rewards(self, rows: torch.Tensor, layout: Layout) -> torch.Tensor:
         """(R, W) executed rows -> (R,) per-step return r_t."""
-        fn = self.step_return
-        if fn is None:
-            from dmpc.robots.go2.returns import TrackingReturn
-
-            fn = TrackingReturn(self.lin, self.yaw, self.alive, self.sigma)
-        return fn(rows, layout)
+        return self.step_return(rows, layout)
 
 
 def cut_windows(rows: torch.Tensor, seg_len: torch.Tensor, seg_fell: torch.Tensor, length: int, stride: int,
@@ -667,10 +650,10 @@ class _Finetune:
         if self.ema is not None:
             tensors.update(state_tensors(self.ema, "ema"))
         tensors.update({f"normalizer.{k}": v for k, v in self.wrapper.normalizer.to_tensors().items()})
-        opt_tensors, opt_info = optimizer_tensors(self.opt)
+        opt_tensors, opt_info = run_state.optimizer_tensors(self.opt)
         tensors.update(opt_tensors)
         tensors.update(self.buffer.to_tensors())
-        write_state(self.out / STATE_FILE, tensors, self._doc(opt_info), STATE_FORMAT)  # all or nothing
+        run_state.write_state(self.out / STATE_FILE, tensors, self._doc(opt_info), STATE_FORMAT)  # all or nothing
         last = self.history[-1] if self.history else {}
         meta = CheckpointMeta(layout=self.layout, horizon=self.H, dt=self.dt, step=self.iteration,
                               train_config=self.cfg.model_dump(mode="json"), train_config_sha256=self.cfg.sha256(),
@@ -683,8 +666,9 @@ class _Finetune:
 
     def restore(self) -> None:
         path = self.out / STATE_FILE
-        tensors, doc = read_state(path, STATE_FORMAT, STATE_VERSION, "finetuning state")
-        check_same_config(doc, self.cfg.model_dump(mode="json"), self.cfg.sha256(), RESUME_FREE_FIELDS, path.parent)
+        tensors, doc = run_state.read_state(path, STATE_FORMAT, STATE_VERSION, "finetuning state")
+        run_state.check_same_config(doc, self.cfg.model_dump(mode="json"), self.cfg.sha256(), RESUME_FREE_FIELDS,
+                                    path.parent)
         try:
             self.model.load_state_dict(strip_prefix(tensors, "model"))
             if self.ema is not None:
@@ -692,7 +676,7 @@ class _Finetune:
             norm = strip_prefix(tensors, "normalizer")
             self.wrapper.normalizer.offset.copy_(norm["offset"])
             self.wrapper.normalizer.scale.copy_(norm["scale"])
-            load_optimizer(self.opt, tensors, doc["optimizer"])
+            run_state.load_optimizer(self.opt, tensors, doc["optimizer"])
             self.buffer.load_tensors(tensors)
         except (RuntimeError, KeyError, ValueError) as exc:
             raise DmpcError(f"resume: {path} does not fit this model ({exc})") from None
@@ -777,7 +761,7 @@ def finetune(cfg: FinetuneConfig | dict[str, Any]) -> FinetuneResult:
         raise DmpcError(f"resume: no saved run to resume: {Path(cfg.out) / STATE_FILE} not found")
     run = _Finetune(cfg)
     try:
-        prepare_run_folder(Path(cfg.out), state_file=STATE_FILE, owned=OWNED_FILES, resume=cfg.resume,
+        run_state.prepare_run_folder(Path(cfg.out), state_file=STATE_FILE, owned=OWNED_FILES, resume=cfg.resume,
                            overwrite=cfg.overwrite, what="finetuning run")
         if cfg.resume:
             run.restore()

@@ -192,13 +192,18 @@ def save_checkpoint(
         },
         "extra": meta.extra,
     }
+    write_pair(paths, blob, doc, "save_checkpoint")
+    return paths
+
+
+def write_pair(paths: CheckpointPaths, blob: bytes, doc: dict[str, Any], what: str, indent: int = 2) -> None:
+    """Write a safetensors ``blob`` and its JSON ``doc`` side by side, atomically, weights first."""
     try:
-        text = json.dumps(doc, indent=2, allow_nan=False)
+        text = json.dumps(doc, indent=indent, allow_nan=False)
     except (TypeError, ValueError) as exc:
-        raise DmpcError(f"save_checkpoint: metadata is not JSON-serializable: {exc}") from None
+        raise DmpcError(f"{what}: metadata is not JSON-serializable: {exc}") from None
     atomic_write_bytes(paths.weights, blob)
     atomic_write_bytes(paths.meta, (text + "\n").encode())
-    return paths
 
 
 # -- loading -------------------------------------------------------------------------------------
@@ -286,6 +291,39 @@ def read_weights(paths: CheckpointPaths, expected_sha256: str | None, fmt: str =
     return tensors
 
 
+@dataclass(frozen=True)
+class ModelDoc:
+    """What every model file's JSON says about the network: how to build it and what it reads."""
+
+    name: str
+    length: int  # L = H + 1 rows the network reads
+    dim: int  # W, the row width
+    kwargs: dict[str, Any]
+    layout: Layout
+    horizon: int  # H
+    dt: float
+    scheduler: dict[str, Any]
+    normalizer: dict[str, Any]
+    weights_sha256: str
+
+
+def model_doc(doc: dict[str, Any], where: Path, what: str) -> ModelDoc:
+    """The :class:`ModelDoc` of a checkpoint's or reward model's JSON ``doc`` (``what`` names it in errors)."""
+    try:
+        spec = doc["model"]
+        out = ModelDoc(name=str(spec.get("name", "")), length=int(spec["horizon"]), dim=int(spec["dim"]),
+                       kwargs=dict(spec["kwargs"]), layout=Layout.from_dict(doc["layout"]),
+                       horizon=int(doc["horizon"]), dt=float(doc["dt"]), scheduler=dict(doc["scheduler"]),
+                       normalizer=dict(doc["normalizer"]), weights_sha256=str(doc["weights_sha256"]))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DmpcError(f"{where}: malformed {what} metadata ({type(exc).__name__}: {exc})") from None
+    if out.length != out.horizon + 1 or out.dim != out.layout.dim:
+        raise DmpcError(f"{where}: the network ({out.length} x {out.dim}) does not fit horizon {out.horizon} + 1 "
+                        f"and layout width {out.layout.dim}")
+    scheduler_from_config(out.scheduler)
+    return out
+
+
 def load_checkpoint(
     path: str | Path,
     device: str | torch.device = "auto",
@@ -302,26 +340,14 @@ def load_checkpoint(
     dev = resolve_device(device)
     paths = checkpoint_paths(path)
     doc = read_metadata(path)
-    where = paths.meta
+    m = model_doc(doc, paths.meta, "checkpoint")
     try:
-        spec = doc["model"]
-        layout = Layout.from_dict(doc["layout"])
-        horizon = int(doc["horizon"])
-        dt = float(doc["dt"])
-        sched_cfg = dict(doc["scheduler"])
-        norm_cfg = dict(doc["normalizer"])
         step = int(doc.get("training", {}).get("step", 0))
-        sha = doc["weights_sha256"]
-        name, length, dim, kwargs = spec["name"], int(spec["horizon"]), int(spec["dim"]), dict(spec["kwargs"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DmpcError(f"{where}: malformed checkpoint metadata ({type(exc).__name__}: {exc})") from None
-    if length != horizon + 1 or dim != layout.dim:
-        raise DmpcError(f"{where}: the model ({length} x {dim}) does not fit horizon {horizon} + 1 "
-                        f"and layout width {layout.dim}")
-    scheduler_from_config(sched_cfg)
-    tensors = read_weights(paths, sha)
-
-    model = build_model(name, length, dim, **kwargs)
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise DmpcError(f"{paths.meta}: malformed checkpoint metadata ({type(exc).__name__}: {exc})") from None
+    tensors = read_weights(paths, m.weights_sha256)
+    name = m.name
+    model = build_model(name, m.length, m.dim, **m.kwargs)
     chosen: Literal["ema", "model"] = weights
     state = strip_prefix(tensors, chosen)
     if not state and chosen == "ema":
@@ -334,10 +360,10 @@ def load_checkpoint(
         first = str(exc).strip().splitlines()
         raise DmpcError(f"{paths.weights}: weights do not fit model '{name}': "
                         f"{' '.join(s.strip() for s in first[:3])}") from None
-    norm = Normalizer.from_tensors(strip_prefix(tensors, "normalizer"), norm_cfg)
+    norm = Normalizer.from_tensors(strip_prefix(tensors, "normalizer"), m.normalizer)
     wrapper = DenoiserWrapper(model, norm).to(dev).eval()
-    return LoadedCheckpoint(wrapper=wrapper, layout=layout, scheduler_config=sched_cfg, horizon=horizon, dt=dt,
-                            step=step, weights=chosen, meta=doc, paths=paths)
+    return LoadedCheckpoint(wrapper=wrapper, layout=m.layout, scheduler_config=m.scheduler, horizon=m.horizon,
+                            dt=m.dt, step=step, weights=chosen, meta=doc, paths=paths)
 
 
 # -- layout compatibility ------------------------------------------------------------------------

@@ -10,7 +10,6 @@ error, training config, dataset path + sha256, the weights' sha256). Both are wr
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,12 +25,14 @@ from dmpc.errors import DmpcError
 from dmpc.io.checkpoint import (
     CheckpointPaths,
     checkpoint_paths,
+    model_doc,
     read_format_json,
     read_weights,
     state_tensors,
     strip_prefix,
+    write_pair,
 )
-from dmpc.io.files import atomic_write_bytes, utc_now
+from dmpc.io.files import utc_now
 from dmpc.layout import Layout
 from dmpc.models.reward_net import RewardModel, RewardNet
 
@@ -86,29 +87,19 @@ def load_reward_model(path: str | Path, device: str | torch.device = "cpu") -> L
     path = resolve_reward_model_path(path)
     paths = checkpoint_paths(path)
     doc = read_reward_metadata(path)
-    where = paths.meta
+    m = model_doc(doc, paths.meta, "reward-model")
     try:
-        spec = doc["model"]
-        layout = Layout.from_dict(doc["layout"])
-        horizon = int(doc["horizon"])
-        dt = float(doc["dt"])
-        sched_cfg = dict(doc["scheduler"])
-        norm_cfg = dict(doc["normalizer"])
         label = str(doc["label"]["name"])
-        cond = doc.get("condition_first_state", False)
-        length, dim, kwargs = int(spec["horizon"]), int(spec["dim"]), dict(spec["kwargs"])
-        sha = doc["weights_sha256"]
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DmpcError(f"{where}: malformed reward-model metadata ({type(exc).__name__}: {exc})") from None
-    if length != horizon + 1 or dim != layout.dim:
-        raise DmpcError(f"{where}: the network ({length} x {dim}) does not fit horizon {horizon} + 1 "
-                        f"and layout width {layout.dim}")
+    except (KeyError, TypeError) as exc:
+        raise DmpcError(f"{paths.meta}: malformed reward-model metadata ({type(exc).__name__}: {exc})") from None
+    cond = doc.get("condition_first_state", False)
+    layout, horizon, dt, sched_cfg = m.layout, m.horizon, m.dt, m.scheduler
     scheduler = scheduler_from_config(sched_cfg)
-    tensors = read_weights(paths, sha, FORMAT, "reward model")
+    tensors = read_weights(paths, m.weights_sha256, FORMAT, "reward model")
     try:
-        net = RewardNet(length, dim, **kwargs)
+        net = RewardNet(m.length, m.dim, **m.kwargs)
         net.load_state_dict(strip_prefix(tensors, "model"), strict=True)
-        norm = Normalizer.from_tensors(strip_prefix(tensors, "normalizer"), norm_cfg)
+        norm = Normalizer.from_tensors(strip_prefix(tensors, "normalizer"), m.normalizer)
         mean, std = float(tensors["label.mean"]), float(tensors["label.std"])
     except (RuntimeError, KeyError, TypeError) as exc:
         first = " ".join(str(exc).strip().splitlines()[:2])
@@ -160,12 +151,7 @@ def save_reward_model(path: str | Path, model: RewardModel, layout: Layout,
         "metrics": metrics,
         **(extra or {}),
     }
-    try:
-        text = json.dumps(doc, indent=1, allow_nan=False)
-    except (TypeError, ValueError) as exc:
-        raise DmpcError(f"save_reward_model: metadata is not JSON-serializable: {exc}") from None
-    atomic_write_bytes(paths.weights, blob)
-    atomic_write_bytes(paths.meta, (text + "\n").encode())
+    write_pair(paths, blob, doc, "save_reward_model", indent=1)
     return paths
 
 

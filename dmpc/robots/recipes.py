@@ -10,7 +10,6 @@ what an episode is. A recipe must pickle (a module-level class) to run in worker
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -20,6 +19,7 @@ import numpy as np
 from dmpc.errors import DmpcError
 from dmpc.io.files import to_jsonable
 from dmpc.layout import Layout
+from dmpc.robots import resolve
 from dmpc.settings import Settings
 
 
@@ -90,16 +90,6 @@ def merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _resolve(ref: str | Callable[..., Any]) -> Callable[..., Any]:
-    if callable(ref):
-        return ref
-    module, _, attr = ref.partition(":")
-    try:
-        return getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as exc:
-        raise DmpcError(f"cannot import '{ref}': {exc}") from None
-
-
 class ScriptedRecipe:
     """Any gymnasium env + scripted policy: ``make_env(spec) -> env``, ``make_policy(env, spec) -> policy``.
 
@@ -135,8 +125,8 @@ class ScriptedRecipe:
         return {"index": int(index), "env_seed": int(rng.integers(0, 2**31 - 1))}
 
     def episode(self, opts: Any, spec: dict[str, Any]) -> DemoEpisode:
-        env = _resolve(self.make_env)(spec)
-        policy = _resolve(self.make_policy)(env, spec)
+        env = resolve(self.make_env, "make_env")(spec)
+        policy = resolve(self.make_policy, "make_policy")(env, spec)
         return DemoEpisode(env=env, policy=policy, steps=max(1, int(round(opts.seconds / self.dt))),
                            seed=spec["env_seed"], close=True)
 
