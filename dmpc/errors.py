@@ -11,12 +11,31 @@ class DmpcError(Exception):
     """A problem with the user's input (task, file, name, value); never a bug in dmpc."""
 
 
-class NonFiniteError(DmpcError):
-    """A NaN/inf where a finite value is required (a reward, a projection's input, a plan).
+class PlanFailure(DmpcError):
+    """One plan failed (NaN/inf, a reward or constraint term that raised); control goes on.
 
     Raised inside planning, it makes that plan a failed plan: the controller keeps playing its
-    buffer and counts the failure instead of stopping (see :mod:`dmpc.mpc.runtime`).
+    buffer and counts the failure by ``kind`` and ``where`` (the term or part that failed) instead
+    of stopping (see :mod:`dmpc.mpc.runtime`).
     """
+
+    kind = "failed"
+
+    def __init__(self, message: str, where: str = "") -> None:
+        super().__init__(message)
+        self.where = where
+
+
+class NonFiniteError(PlanFailure):
+    """A NaN/inf where a finite value is required (a reward, a projection's input, a plan)."""
+
+    kind = "non_finite"
+
+
+class TermError(PlanFailure):
+    """A reward or constraint term raised an exception while a plan was made (``where``: its key)."""
+
+    kind = "term_error"
 
 
 def did_you_mean(name: str, choices: Iterable[str]) -> str:

@@ -286,7 +286,8 @@ def test_non_finite_plan_falls_back_to_the_buffer(how: str) -> None:
     assert sampler.calls[2].s0[0, 0] == 11 and sampler.calls[2].warm_start is None
     assert sampler.calls[3].warm_start is not None  # the refresh is a one-off
     st = ctrl.stats()
-    assert st["non_finite_plans"] == 1 and st["stale_ticks"] == 3 and st["refresh_reasons"]["non_finite"] == 1
+    assert st["non_finite_plans"] == 1 and st["stale_ticks"] == 3 and st["refresh_reasons"]["failed"] == 1
+    assert st["failures"]["non_finite"] == 1
 
 
 def test_non_finite_plan_with_zero_margin_retries_next_tick() -> None:
@@ -298,15 +299,30 @@ def test_non_finite_plan_with_zero_margin_retries_next_tick() -> None:
     assert ctrl.stats()["non_finite_plans"] == 2
 
 
-def test_non_finite_first_plan_raises() -> None:
+def test_a_failed_first_plan_holds_the_fallback_until_a_plan_succeeds() -> None:
+    """No buffer yet: the zero action is held (stale ticks) while the next plan, cold, is made."""
     ctrl = make(FakeSampler(11, raise_nonfinite={0}), 11, 3)
-    with pytest.raises(NonFinitePlanError):
-        ctrl.reset(state_at(0))
+    ctrl.reset(state_at(0))
+    first = [ctrl.act(state_at(t)) for t in range(3)]
+    assert all(bool((a == 0).all()) for a in first)  # the fallback (plan 1 started at tick 0, due at 3)
+    assert decode(ctrl.act(state_at(3))) == (1, 3)
+    st = ctrl.stats()
+    assert st["stale_ticks"] == 3 and st["failures"]["non_finite"] == 1 and st["refresh_reasons"]["no_plan"] == 1
 
 
-def test_other_sampler_errors_propagate_at_once() -> None:
+def test_a_plan_that_raises_is_a_failed_plan_counted_by_kind() -> None:
     sampler = FakeSampler(11, raise_error={1})
     ctrl = make(sampler, 11, 3)
+    applied = run(ctrl, 16)
+    assert applied[:11] == [(0, i) for i in range(11)]  # the old plan kept playing
+    st = ctrl.stats()
+    assert st["failed_plans"] == 1 and st["failures"] == {"error": 1, "error:DmpcError": 1}
+    assert st["first_failure"] == "error: plan 1: boom"
+
+
+def test_other_sampler_errors_propagate_at_once_when_not_absorbed() -> None:
+    sampler = FakeSampler(11, raise_error={1})
+    ctrl = make(sampler, 11, 3, absorb_errors=False)
     ctrl.reset(state_at(0))
     for t in range(8):
         ctrl.act(state_at(t))
@@ -371,12 +387,25 @@ def test_realtime_zero_margin_holds_while_planning() -> None:
 
 def test_realtime_sampler_error_surfaces_before_the_due_tick() -> None:
     sampler = FakeSampler(11, raise_error={1}, gated={1})
-    ctrl = make(sampler, 11, 3, mode="realtime")
+    ctrl = make(sampler, 11, 3, mode="realtime", absorb_errors=False)
     run(ctrl, 9)  # plan 1 started at tick 8, due at tick 11
     sampler.release[1].set()
     assert ctrl.wait(EVENT_TIMEOUT)
     with pytest.raises(DmpcError, match="boom"):
         ctrl.act(state_at(9))
+    ctrl.close()
+
+
+def test_realtime_a_plan_that_raises_is_counted_and_control_goes_on() -> None:
+    sampler = FakeSampler(11, raise_error={1}, gated={1})
+    ctrl = make(sampler, 11, 3, mode="realtime")
+    run(ctrl, 9)
+    sampler.release[1].set()
+    assert ctrl.wait(EVENT_TIMEOUT)
+    actions = [decode(ctrl.act(state_at(t))) for t in range(9, 14)]
+    assert actions[:2] == [(0, 9), (0, 10)]  # the old plan plays on; no exception reaches the control loop
+    st = ctrl.stats()
+    assert st["failures"] == {"error": 1, "error:DmpcError": 1}
     ctrl.close()
 
 

@@ -67,9 +67,13 @@ class EpisodeSummary:
     plans: int
     cold_plans: int
     deadline_misses: int
-    nonfinite_plans: int
+    nonfinite_plans: int  # every failed plan (NaN/inf, or a term that raised); control went on
+    failures: dict[str, int] = field(default_factory=dict)  # by kind, and by kind:where (term)
+    first_failure: str | None = None
+    unscored_windows: int = 0  # executed windows left out of reward_terms_executed (a term failed on them)
     joint_means: dict[str, float] = field(default_factory=dict)
     overrides: list[str] = field(default_factory=list)
+    video: str | None = None  # the clip of the first episode, when one was rendered
 
     def measure(self, name: str) -> float | None:
         """A robot measure by name (None when the robot does not measure it)."""
@@ -147,6 +151,7 @@ class _Scores:
         self.executed: dict[str, list[float]] = {}
         self.viol_planned: list[float] = []
         self.viol_executed: list[float] = []
+        self.unscored_windows = 0  # executed windows a term failed on (NaN or an exception): left out
         self._last: Any = None
 
     def plan(self, controller: MPCController) -> None:
@@ -166,11 +171,22 @@ class _Scores:
         if not windows:
             return
         tau = torch.as_tensor(np.stack(windows), dtype=torch.float32)
-        out = self.objective.reward(Trajectory(tau, layout, dt))
-        for name, value in out.terms.items():
-            self.executed.setdefault(name, []).extend(value.detach().float().tolist())
-        if self.objective.constraints is not None:
-            self.viol_executed.append(float(self.objective.constraints.violation(tau).max()))
+        try:
+            out = self.objective.reward(Trajectory(tau, layout, dt))
+            scored = [(out, tau)]
+        except Exception:  # a term failed on some window: score them one by one, leave the failing ones out
+            scored = []
+            for w in tau:
+                try:
+                    scored.append((self.objective.reward(Trajectory(w[None], layout, dt)), w[None]))
+                except Exception:
+                    self.unscored_windows += 1
+        for out, _ in scored:
+            for name, value in out.terms.items():
+                self.executed.setdefault(name, []).extend(value.detach().float().tolist())
+        if self.objective.constraints is not None and scored:
+            kept = torch.cat([w for _, w in scored])
+            self.viol_executed.append(float(self.objective.constraints.violation(kept).max()))
 
 
 def _weight_schedule(task: Task, reward: Any, controller: MPCController, dt: float) -> Callable[[int], None] | None:
@@ -287,6 +303,10 @@ def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Ca
     summary = _summarize(state)
     summary.overrides = list(overrides or [])
     atomic_write_text(out_dir / "summary.json", summary.to_json())
+    consumed = sum(len(s.get("latency_ms", [])) for s in state.stats)  # plans that finished (ok or failed)
+    if consumed and summary.nonfinite_plans >= consumed:
+        raise DmpcError(f"every plan failed ({consumed} of {consumed}); the first: {summary.first_failure} "
+                        f"(results in {out_dir})")
     return summary
 
 
@@ -314,9 +334,20 @@ def _summarize(run: _Run) -> EpisodeSummary:
         cold_plans=sum(int(s.get("cold_plans", 0)) for s in stats_all),
         deadline_misses=sum(int(s.get("deadline_misses", 0)) for s in stats_all),
         nonfinite_plans=sum(int(s.get("non_finite_plans", 0)) for s in stats_all),
+        failures=_merged_failures(stats_all),
+        unscored_windows=scores.unscored_windows,
+        first_failure=next((s["first_failure"] for s in stats_all if s.get("first_failure")), None),
         joint_means={name: float(run.q_sum[j] / run.q_count) for j, name in enumerate(run.q_names)}
         if run.q_count else {},
     )
+
+
+def _merged_failures(stats_all: list[dict[str, Any]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for s in stats_all:
+        for k, v in s.get("failures", {}).items():
+            out[k] = out.get(k, 0) + int(v)
+    return out
 
 
 def sustained_rate(horizon: int, margin: int, dt: float, latency_s: float) -> float:
@@ -350,14 +381,22 @@ def run_one(task: Task, out: Path, overrides: list[str] | None = None, *,
     planner = build_planner(task, loaded)
     check_env(task)
     ensure_dir(out)
+    for stale in ("error.txt", "summary.json"):
+        with disk_errors(out):
+            (out / stale).unlink(missing_ok=True)
     atomic_write_text(out / "task.json", json.dumps(task.config, indent=2))
 
     def factory(env_cfg: dict[str, Any]) -> Any:
         return robots.make(task.spec.robot, env_cfg)
 
-    summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides, on_tick=on_tick)
-    if video:
-        render_video(task, planner, out / "episode0.mp4")
+    try:
+        summary = run_episodes(task, planner, out, env_factory=factory, overrides=overrides, on_tick=on_tick)
+        if video:
+            summary.video = str(render_video(task, planner, out / "episode0.mp4"))
+            atomic_write_text(out / "summary.json", summary.to_json())
+    except DmpcError as exc:
+        atomic_write_text(out / "error.txt", f"{exc}\n")  # a failed run's folder says why
+        raise
     return summary
 
 

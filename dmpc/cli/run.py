@@ -90,8 +90,13 @@ def print_summary(summary: Any, out: Path, robot: str = "go2") -> None:
         table.add_row("  warm-started plans only (ms)",
                       f"{s.plan_latency_warm_ms_p50:.1f} / {s.plan_latency_warm_ms_p99:.1f}")
     table.add_row("control rate sustained at p99 (Hz)", f"{s.control_rate_hz_planner:.1f}")
-    table.add_row("plans (cold) / non-finite", f"{s.plans} ({s.cold_plans}) / {s.nonfinite_plans}")
+    table.add_row("plans (cold) / failed", f"{s.plans} ({s.cold_plans}) / {s.nonfinite_plans}")
+    if s.failures:
+        table.add_row("  failed plans by kind", ", ".join(f"{k} {v}" for k, v in sorted(s.failures.items())))
+        table.add_row("  first failure", str(s.first_failure))
     table.add_row("results", str(out))
+    if s.video:
+        table.add_row("video", s.video)
     console().print(table)
 
 

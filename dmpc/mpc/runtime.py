@@ -53,11 +53,15 @@ the sampler's device and copies each finished plan to the host, so the control t
 host memory and never queues work behind the planner on a GPU stream; this non-blocking guarantee
 assumes the observations come from the host (a robot), not from a simulator on the same GPU.
 
-Non-finite plans. A plan that raises ``NonFinitePlanError`` or returns NaN/inf is discarded when it
-is consumed: the active plan's buffered actions keep playing, the failure is counted, the next plan
-is cold, and it is started at once (at the next tick for D = 0: at most one plan starts per tick).
-Any other exception from the sampler propagates out of the first ``act`` (or ``reset``) that sees it
-finished, without waiting for the due tick.
+Failed plans. A plan that returns NaN/inf, or whose sampler call raises an exception (a
+:class:`~dmpc.errors.PlanFailure` -- a NaN reward, a plugin term that raised -- or any other
+``Exception``), is discarded when it is consumed: the active plan's buffered actions keep playing,
+the failure is counted by kind and by where it happened (``stats()["failures"]``), the next plan is
+cold, and it is started at once (at the next tick for D = 0: at most one plan starts per tick).
+When the first plan of an episode fails there is no buffer yet: the controller holds the
+``fallback_action`` (zeros: the robot's neutral command) on stale ticks until a plan succeeds.
+With ``absorb_errors=False`` only PlanFailures are absorbed and any other exception propagates out
+of the first ``act`` (or ``reset``) that sees it finished, without waiting for the due tick.
 """
 
 from __future__ import annotations
@@ -75,10 +79,9 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 
-from dmpc.errors import DmpcError
+from dmpc.errors import DmpcError, PlanFailure
 from dmpc.layout import Layout
 from dmpc.mpc.plan_buffer import PlanBuffer
-from dmpc.sampler import NonFinitePlanError
 
 Mode = Literal["lockstep", "realtime"]
 MODES: tuple[str, ...] = ("lockstep", "realtime")
@@ -135,7 +138,9 @@ class _Counters:
     cold_plans: int = 0
     warm_plans: int = 0
     deadline_misses: int = 0
-    non_finite_plans: int = 0
+    non_finite_plans: int = 0  # every failed plan (NaN/inf or an exception)
+    failures: dict[str, int] = field(default_factory=dict)  # "kind" and "kind:where" -> count
+    first_failure: str | None = None
     stale_ticks: int = 0
     ticks: int = 0
     refresh_reasons: dict[str, int] = field(default_factory=dict)
@@ -178,6 +183,7 @@ class MPCController:
         command_field: the layout's state field holding the command (None: no command tracking
             unless ``act`` is given ``command=``). Required to exist when ``cache_refresh`` is on.
         command_tol: commands closer than this (max abs difference) count as unchanged.
+        absorb_errors: count any exception of a plan as a failed plan (True) or only PlanFailures.
     """
 
     def __init__(
@@ -194,6 +200,7 @@ class MPCController:
         *,
         command_field: str | None = "command",
         command_tol: float = 0.0,
+        absorb_errors: bool = True,
     ) -> None:
         if not callable(getattr(sampler, "plan", None)):
             raise DmpcError("the sampler must have a plan(s0, warm_start, skip_steps, generator) method")
@@ -222,6 +229,7 @@ class MPCController:
                             f"{n_steps} denoising steps")
         self.sampler = sampler
         self.layout = layout
+        self.absorb_errors = bool(absorb_errors)
         self.mode: Mode = mode
         self.cache_refresh = bool(cache_refresh)
         self.command_tol = float(command_tol)
@@ -249,6 +257,7 @@ class MPCController:
         self._generator: torch.Generator | None = None
         self._executor: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()  # executor creation / shutdown only; the control path takes no lock
+        self._fallback = torch.zeros((0, self.action_dim))  # (E, A), set by reset()
         self._reset_state()
 
     @classmethod
@@ -330,14 +339,13 @@ class MPCController:
             self._generator = torch.Generator(device=dev).manual_seed(self.seed if seed is None else int(seed))
         cmd = self._command(s0, command)
         self._counters.refresh_reasons["first"] = 1
+        self._fallback = torch.zeros((s0.shape[0], self.action_dim), dtype=s0.dtype,
+                                     device=self._buffer_device(dev))
         job = self._start(s0, cmd, cold=True, warm=None, synchronous=True)
         outcome = job.poll()
         assert outcome is not None
         self._job = None
-        self._accept(job, outcome)
-        if self._active is None:
-            detail = f": {outcome.error}" if outcome.error is not None else " (NaN/inf in the trajectory)"
-            raise NonFinitePlanError(f"the first plan of the episode is not finite{detail}")
+        self._accept(job, outcome)  # a failed first plan leaves no active plan: act() holds the fallback
 
     def act(self, state: torch.Tensor, command: torch.Tensor | None = None) -> torch.Tensor:
         """(E, S) latest observation -> (E, A) the action for this tick (on ``state``'s device).
@@ -345,21 +353,26 @@ class MPCController:
         ``command`` (E, C): the current command, when it is not part of the state (overrides
         ``command_field`` for the refresh test). Never blocks in realtime mode.
         """
-        if self._active is None or self._num_envs is None:
+        if self._num_envs is None:
             raise DmpcError("call reset(state0) before act()")
         s = self._check_state(state, self._num_envs)
         t = self._tick
         self._consume(t)
         active = self._active
-        if self._job is None and active.index(t) >= self.horizon - self.replan_margin:
+        if self._job is None and (active is None or active.index(t) >= self.horizon - self.replan_margin):
             cmd = self._command(s, command)
             cold, reason = self._plan_kind(t, cmd)
             self._counters.refresh_reasons[reason] = self._counters.refresh_reasons.get(reason, 0) + 1
-            self._start(s, cmd, cold=cold, warm=None if cold else active.shifted(t),
-                        warm_rows=active.kept_rows(t),
+            self._start(s, cmd, cold=cold, warm=None if cold or active is None else active.shifted(t),
+                        warm_rows=None if active is None else active.kept_rows(t),
                         synchronous=self.mode == "lockstep")
             self._consume(t)  # D = 0: due now (and a lockstep sampler error surfaces here, at once)
         active = self._active
+        if active is None:  # no plan has succeeded yet this episode: hold the fallback action
+            self._counters.stale_ticks += 1
+            self._tick = t + 1
+            self._counters.ticks += 1
+            return self._fallback.to(device=state.device, copy=True)
         if active.index(t) >= self.horizon:
             self._counters.stale_ticks += 1
         action = active.action(t, self._action_cols)
@@ -395,6 +408,9 @@ class MPCController:
             "warm_plans": c.warm_plans,
             "deadline_misses": c.deadline_misses,
             "non_finite_plans": c.non_finite_plans,
+            "failed_plans": c.non_finite_plans,
+            "failures": dict(c.failures),
+            "first_failure": c.first_failure,
             "stale_ticks": c.stale_ticks,
             "ticks": c.ticks,
             "refresh_reasons": dict(c.refresh_reasons),
@@ -469,11 +485,12 @@ class MPCController:
     def _plan_kind(self, t: int, cmd: torch.Tensor | None) -> tuple[bool, str]:
         """(cold, reason) for a plan started at tick ``t``."""
         active = self._active
-        assert active is not None
+        if active is None:
+            return True, "no_plan"
         if self.cache_skip == 0:
             return True, "no_cache"
         if self._force_cold:
-            return True, "non_finite"
+            return True, "failed"
         if self._refresh_requested:
             return True, "requested"
         if self.cache_refresh and self._command_changed(cmd, active.command):
@@ -548,9 +565,9 @@ class MPCController:
         if job is None:
             return
         outcome = job.poll()
-        if outcome is not None and outcome.error is not None and not isinstance(outcome.error, NonFinitePlanError):
+        if outcome is not None and outcome.error is not None and not self._absorbed(outcome.error):
             self._job = None
-            raise outcome.error  # a bug or a user error, not a planning failure: report it at once
+            raise outcome.error  # not a planning failure (an interrupt; a bug when not absorbing): at once
         if t < job.due:
             return
         if outcome is None:
@@ -561,9 +578,31 @@ class MPCController:
         self._job = None
         self._accept(job, outcome)
 
+    def _absorbed(self, error: BaseException) -> bool:
+        """Does this exception of a plan make a failed plan (True) or propagate (False)?"""
+        return isinstance(error, PlanFailure) or (self.absorb_errors and isinstance(error, Exception))
+
+    def _count_failure(self, error: BaseException | None) -> None:
+        c = self._counters
+        c.non_finite_plans += 1
+        if error is None:
+            kind, where, text = "non_finite", "trajectory", "the plan's trajectory holds NaN/inf"
+        else:
+            if isinstance(error, PlanFailure):
+                kind, where = error.kind, error.where
+            else:
+                kind, where = "error", type(error).__name__
+            text = str(error) or type(error).__name__
+        c.failures[kind] = c.failures.get(kind, 0) + 1
+        if where:
+            c.failures[f"{kind}:{where}"] = c.failures.get(f"{kind}:{where}", 0) + 1
+        if c.first_failure is None:
+            c.first_failure = f"{kind}: {text}"
+        self._force_cold = True
+
     def _accept(self, job: _Job, outcome: _Outcome) -> None:
         c = self._counters
-        if outcome.error is not None and not isinstance(outcome.error, NonFinitePlanError):
+        if outcome.error is not None and not self._absorbed(outcome.error):
             raise outcome.error
         c.latency_ms.append(outcome.latency_ms)
         c.latency_cold.append(job.cold)
@@ -574,8 +613,7 @@ class MPCController:
             if tuple(traj.shape) != expected:
                 raise DmpcError(f"the sampler returned a plan of shape {tuple(traj.shape)}, expected {expected}")
         if traj is None or not outcome.finite:
-            c.non_finite_plans += 1
-            self._force_cold = True
+            self._count_failure(outcome.error)
             return
         self._active = PlanBuffer(trajectory=traj, origin=job.origin, command=job.command, result=outcome.result,
                                   cold=job.cold, plan_id=job.plan_id)

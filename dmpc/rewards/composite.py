@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from dmpc.errors import DmpcError
+from dmpc.errors import DmpcError, NonFiniteError, TermError
 from dmpc.layout import Trajectory
 from dmpc.registry import BuildContext
 
@@ -24,15 +24,27 @@ class RewardTermError(DmpcError):
         self.term = term
 
 
-class NonFiniteRewardError(RewardTermError):
-    """A reward term returned NaN or +-inf; ``rows`` are the batch rows (candidates) affected."""
+class NonFiniteRewardError(RewardTermError, NonFiniteError):
+    """A reward term returned NaN or +-inf; ``rows`` are the batch rows (candidates) affected.
+
+    Inside a plan it is a failed plan (a :class:`~dmpc.errors.NonFiniteError` at ``rewards.<term>``).
+    """
 
     def __init__(self, term: str, rows: list[int], batch: int) -> None:
         shown = rows[:8]
         more = f" (+{len(rows) - len(shown)} more)" if len(rows) > len(shown) else ""
-        super().__init__(term, f"reward term '{term}' returned NaN/inf for {len(rows)} of {batch} candidate(s), "
-                               f"rows {shown}{more}")
+        RewardTermError.__init__(self, term, f"reward term '{term}' returned NaN/inf for {len(rows)} of {batch} "
+                                             f"candidate(s), rows {shown}{more}")
+        self.where = f"rewards.{term}"
         self.rows = rows
+
+
+class RewardTermRaised(RewardTermError, TermError):
+    """A reward term raised an exception while it was evaluated (a failed plan at ``rewards.<term>``)."""
+
+    def __init__(self, term: str, exc: BaseException) -> None:
+        RewardTermError.__init__(self, term, f"reward term '{term}' raised {type(exc).__name__}: {exc}")
+        self.where = f"rewards.{term}"
 
 
 class RewardShapeError(RewardTermError):
@@ -167,7 +179,12 @@ class CompositeReward:
         batch = traj.batch
         values: dict[str, torch.Tensor] = {}
         for name, _, fn in self._entries:
-            r = fn(traj)
+            try:
+                r = fn(traj)
+            except DmpcError:
+                raise
+            except Exception as exc:  # a plugin's bug: this plan fails, control goes on (and says where)
+                raise RewardTermRaised(name, exc) from exc
             if not isinstance(r, torch.Tensor):
                 raise RewardShapeError(name, f"reward term '{name}' returned {type(r).__name__}, expected a tensor "
                                              f"of shape ({batch},)")
