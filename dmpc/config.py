@@ -62,6 +62,19 @@ _HYDRA_VOLATILE = ("job.config_name", "job.name", "job.override_dirname", "job.i
 _RESOLVER = re.compile(r"\$\{\s*([A-Za-z_][\w.\-]*)\s*:")
 
 
+def _add_or_set(override: str) -> str:
+    """``a.b=v`` -> ``++a.b=v``: a dotted key is set whether or not the task has it yet (free-form
+    sections such as ``rewards.X.params`` or ``run.weight_schedule`` would otherwise need ``+``); a
+    misspelled key is then refused by validation, which lists the valid ones. Group choices
+    (``planner=config_A``), ``+``/``~`` overrides and Hydra's own keys are left as they are."""
+    if override.startswith(("+", "~")) or "=" not in override:
+        return override
+    key = override.split("=", 1)[0]
+    if "." not in key or "/" in key or "@" in key or key.startswith("hydra"):
+        return override
+    return "++" + override
+
+
 def split_overrides(overrides: list[str] | tuple[str, ...]) -> tuple[list[str], list[str]]:
     """(task overrides, hydra overrides); a hydra override other than the launcher's is refused."""
     task, hydra_ov = [], []
@@ -190,6 +203,7 @@ def compose_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] =
 
     path = check_task_file(task_file)
     _, hydra_overrides = split_overrides(overrides)
+    overrides = [_add_or_set(o) for o in overrides]
     _prescan(path)
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
@@ -200,8 +214,13 @@ def compose_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] =
         raw = OmegaConf.to_container(cfg, resolve=False)
     except DmpcError:
         raise
+    except RecursionError:
+        cycle = defaults_cycle(path)
+        raise DmpcError(f"{path.name}: defaults: a cycle: {cycle}" if cycle else
+                        f"{path.name}: defaults nest too deep (a cycle?)") from None
     except Exception as exc:  # Hydra/OmegaConf raise many types; all mean "bad task or override"
-        raise DmpcError(f"{path.name}: {hydra_message(exc)}") from None
+        located = yaml_message(exc)
+        raise DmpcError(located or f"{path.name}: {_with_hint(hydra_message(exc), exc)}") from None
     finally:
         GlobalHydra.instance().clear()
     assert isinstance(raw, dict)
@@ -215,6 +234,66 @@ def compose_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] =
         raise DmpcError(f"{path.name}: {hydra_message(exc)}") from None
     assert isinstance(data, dict)
     return data
+
+
+def yaml_message(exc: BaseException) -> str | None:
+    """``file:line:column: problem (context)`` of a YAML error anywhere in the exception chain, or None."""
+    cur: BaseException | None = exc
+    while cur is not None:
+        mark = getattr(cur, "problem_mark", None)
+        if mark is not None and getattr(cur, "problem", None):
+            context = getattr(cur, "context", None)
+            name = Path(str(mark.name)).name if mark.name else "<yaml>"
+            extra = f" ({context})" if context else ""
+            return f"{name}:{mark.line + 1}:{mark.column + 1}: {cur.problem}{extra}"
+        cur = cur.__cause__ or cur.__context__
+    return None
+
+
+def defaults_cycle(task_file: Path) -> str | None:
+    """The first cycle of a task's ``defaults`` among the task files of its folder (``a -> b -> a``), or None."""
+    import yaml
+
+    def deps(path: Path) -> list[Path]:
+        try:
+            raw = yaml.safe_load(path.read_text()) or {}
+        except (yaml.YAMLError, OSError):
+            return []
+        out = []
+        for entry in (raw.get("defaults") or []) if isinstance(raw, dict) else []:
+            name = entry if isinstance(entry, str) else None
+            if name and not name.startswith(("/", "_")) and (path.parent / f"{name}.yaml").is_file():
+                out.append(path.parent / f"{name}.yaml")
+        return out
+
+    def walk(path: Path, stack: list[Path]) -> list[Path] | None:
+        if path in stack:
+            return [*stack[stack.index(path):], path]
+        for nxt in deps(path):
+            found = walk(nxt, [*stack, path])
+            if found:
+                return found
+        return None
+
+    cycle = walk(task_file, [])
+    return " -> ".join(p.name for p in cycle) if cycle else None
+
+
+def _with_hint(message: str, exc: BaseException) -> str:
+    """Hydra's "To append to your config use +key=value" hint, kept when it is in the chain."""
+    text = "\n".join(str(e) for e in _chain(exc))
+    for line in text.splitlines():
+        if "To append to your config use" in line and line.strip() not in message:
+            return f"{message} ({line.strip()}: the key is not in the task yet)"
+    return message
+
+
+def _chain(exc: BaseException) -> list[BaseException]:
+    out, cur = [], exc
+    while cur is not None and len(out) < 8:
+        out.append(cur)
+        cur = cur.__cause__ or cur.__context__
+    return out
 
 
 def hydra_message(exc: BaseException) -> str:

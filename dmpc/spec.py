@@ -9,13 +9,25 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
-from dmpc.errors import DmpcError
+from dmpc.errors import validation_error
+
+_NUMBERS = (int, float, int | None, float | None, float | int)
 
 
 class _Strict(BaseModel):
+    """Unknown keys refused; a number field refuses ``true``/``false`` (pydantic would read them as 1/0)."""
+
     model_config = ConfigDict(extra="forbid")
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        field = cls.model_fields.get(info.field_name or "")
+        if isinstance(value, bool) and field is not None and field.annotation in _NUMBERS:
+            raise ValueError(f"expected a number, got {str(value).lower()}")
+        return value
 
 
 class PlannerSpec(_Strict):
@@ -118,6 +130,9 @@ class TaskSpec(_Strict):
 
     @model_validator(mode="after")
     def _scheduled_terms_exist(self) -> TaskSpec:
+        if not self.rewards:
+            raise ValueError("rewards: a task needs at least one reward term (the planner ranks its candidates "
+                             "by the reward); add one, e.g. defaults: [walk]")
         for name in self.run.weight_schedule:
             if name not in self.rewards:
                 valid = ", ".join(sorted(self.rewards)) or "(no reward terms)"
@@ -131,15 +146,8 @@ def parse_task(data: dict[str, Any], source: str = "task") -> TaskSpec:
         return TaskSpec.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            parent = err["loc"][:-1]
-            model: type[BaseModel] = _model_at(parent)
-            valid = ", ".join(model.model_fields)
-            msg = f"unknown key; valid: {valid}"
-        more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
-        raise DmpcError(f"{source}: {loc}: {msg}{more}") from None
+        valid = _model_at(err["loc"][:-1]).model_fields if err["type"] == "extra_forbidden" else None
+        raise validation_error(exc, source, valid=valid) from None
 
 
 def _model_at(path: tuple[Any, ...]) -> type[BaseModel]:

@@ -88,3 +88,20 @@ def test_an_unknown_robot_lists_the_valid_ones() -> None:
 def test_a_missing_piece_says_who_needs_it() -> None:
     with pytest.raises(DmpcError, match="robot 'point_mass' has no finetune return .dmpc finetune needs one"):
         robots.piece("point_mass", "finetune_return", "dmpc finetune")
+
+
+@pytest.mark.parametrize("robot", ["go2", "point_mass"])
+def test_every_builtin_field_says_its_units_and_frame(robot: str) -> None:
+    docs = robots.field_docs(robot)
+    assert set(docs) == set(robots.layout(robot).names)
+    assert all(d.units and d.frame and d.description for d in docs.values())
+
+
+def test_dmpc_layout_prints_fields_units_and_frames() -> None:
+    from conftest import run_cli
+
+    res = run_cli("layout", "--robot", "go2")
+    assert res.returncode == 0, res.stderr
+    assert "base_lin_vel" in res.stdout and "body" in res.stdout and "m/s" in res.stdout and "W = 60" in res.stdout
+    bad = run_cli("layout", "--robot", "go3")
+    assert bad.returncode == 2 and "unknown robot 'go3'" in bad.stderr and len(bad.stderr.splitlines()) == 1

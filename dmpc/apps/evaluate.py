@@ -370,6 +370,13 @@ def check_env(task: Task) -> None:
         raise DmpcError(f"env: {exc}") from None
 
 
+def prepare_planner(task: Task) -> Planner:
+    """Everything ``dmpc run`` checks before it steps physics: the env config, the device, the checkpoint
+    (found, loads, its layout is the robot's), the planner settings against it, and the batch size."""
+    check_env(task)
+    return build_planner(task, load_task_checkpoint(task, task.spec.planner.device))
+
+
 def run_one(task: Task, out: Path, overrides: list[str] | None = None, *,
             on_tick: Callable[[dict[str, Any]], None] | None = None, video: bool = False) -> EpisodeSummary:
     """Load the planner for ``task`` and run its episodes into ``out``; returns the EpisodeSummary.
@@ -377,9 +384,7 @@ def run_one(task: Task, out: Path, overrides: list[str] | None = None, *,
     ``on_tick`` is called every control tick (a live view); ``video`` also renders a clip of one
     episode (robots whose entry has a ``render``).
     """
-    loaded = load_task_checkpoint(task, task.spec.planner.device)
-    planner = build_planner(task, loaded)
-    check_env(task)
+    planner = prepare_planner(task)
     ensure_dir(out)
     for stale in ("error.txt", "summary.json"):
         with disk_errors(out):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -43,9 +44,13 @@ def checkpoint_path(task: Task) -> Path:
 
 def load_task_checkpoint(task: Task, device: str | torch.device = "auto") -> LoadedCheckpoint:
     """Load the task's checkpoint on ``device`` and check it against the robot's layout."""
+    try:
+        dev = resolve_device(device)
+    except DmpcError as exc:
+        raise DmpcError(f"planner.{exc}") from None
     path = checkpoint_path(task)
     try:
-        loaded = load_checkpoint(path, resolve_device(device))
+        loaded = load_checkpoint(path, dev)
     except DmpcError as exc:
         raise DmpcError(f"checkpoint: {exc}") from None
     robot_layout, _ = resolve_layout(task.spec)
@@ -82,12 +87,65 @@ class Planner:
     device: torch.device
 
 
+def activation_bytes(wrapper: Any) -> int:
+    """Bytes of every module output of one model forward on one trajectory (an upper bound on what one
+    more candidate costs), measured with forward hooks on a (1, L, W) probe."""
+    total = 0
+
+    def hook(_m: Any, _i: Any, out: Any) -> None:
+        nonlocal total
+        for t in out if isinstance(out, (tuple, list)) else (out,):
+            if isinstance(t, torch.Tensor):
+                total += t.numel() * t.element_size()
+
+    handles = [m.register_forward_hook(hook) for m in wrapper.model.modules()]
+    try:
+        with torch.no_grad():
+            x = torch.zeros((1, wrapper.horizon, wrapper.dim), device=wrapper.device, dtype=wrapper.dtype)
+            wrapper.model(x, torch.ones(1, dtype=torch.long, device=wrapper.device))
+    finally:
+        for h in handles:
+            h.remove()
+    return total
+
+
+def available_bytes(device: torch.device) -> int | None:
+    """Free memory on ``device`` (MemAvailable on the host; the CUDA allocator's free memory), or None."""
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return int(free)
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def check_batch_fits(task: Task, loaded: LoadedCheckpoint) -> None:
+    """Refuse a plan batch (N candidates x E envs) whose model activations cannot fit in free memory.
+
+    Guidance keeps the activations for a backward pass, so the estimate doubles with it.
+    """
+    p, run = task.spec.planner, task.spec.run
+    batch = p.n_candidates * run.num_envs
+    need = batch * activation_bytes(loaded.wrapper) * (2 if p.guidance else 1)
+    free = available_bytes(loaded.wrapper.device)
+    if free is not None and need > 0.8 * free:
+        raise DmpcError(f"planner.n_candidates: {p.n_candidates} candidates x {run.num_envs} env(s) = {batch:,} "
+                        f"trajectories per plan need about {need / 2**30:.1f} GiB for the model alone; "
+                        f"{loaded.wrapper.device} has {free / 2**30:.1f} GiB free")
+
+
 def build_planner(task: Task, loaded: LoadedCheckpoint) -> Planner:
     """Bind the task's rewards and constraints to the checkpoint's layout and make the sampler."""
     p = task.spec.planner
     if p.horizon != loaded.horizon:
         raise DmpcError(f"planner.horizon: the checkpoint was trained with H = {loaded.horizon}, the task says "
                         f"{p.horizon}")
+    check_batch_fits(task, loaded)
     device = loaded.wrapper.device
     if device.type == "cpu" and p.cpu_threads is not None:
         torch.set_num_threads(p.cpu_threads)
@@ -98,3 +156,47 @@ def build_planner(task: Task, loaded: LoadedCheckpoint) -> Planner:
         projection=p.projection, warm_tail=p.warm_tail)
     return Planner(sampler=sampler, objective=objective, layout=loaded.layout, horizon=loaded.horizon,
                    dt=loaded.dt, device=device)
+
+
+def dry_run(planner: Planner) -> dict[str, Any]:
+    """Plan once from the prior's mean state and check every reward term on the candidates.
+
+    Each term must return a floating (B,) tensor, finite on these plausible trajectories, and, where
+    guidance is on and the term's weight is not 0, depend differentiably on the trajectory (a
+    detached tensor, ``.item()``, ``argmax`` or an integer output gives guidance nothing). Failures
+    are one-line DmpcErrors naming ``rewards.<key>``. Returns the plan's per-term means.
+    """
+    from dmpc.layout import Trajectory
+
+    sampler, layout = planner.sampler, planner.layout
+    offset = sampler.wrapper.normalizer.offset.detach()
+    s0 = offset[layout.indices("state")].reshape(1, -1).to(device=planner.device, dtype=sampler.wrapper.dtype)
+    gen = torch.Generator(device=planner.device).manual_seed(0)
+    result = sampler.plan(s0, generator=gen)
+    tau = result.candidates.reshape(-1, *result.candidates.shape[2:]).detach()
+    reward = planner.objective.reward
+    guided = sampler.guidance and sampler.guidance_scale > 0
+    for name, weight, fn in getattr(reward, "_entries", []):
+        where = f"rewards.{name}"
+        leaf = tau.clone().requires_grad_(guided)
+        with torch.enable_grad():
+            try:
+                r = fn(Trajectory(leaf, layout, planner.dt))
+            except DmpcError:
+                raise
+            except Exception as exc:
+                raise DmpcError(f"{where}: raised {type(exc).__name__} on a planned trajectory: {exc}") from None
+            if not isinstance(r, torch.Tensor) or r.shape != (tau.shape[0],):
+                got = tuple(r.shape) if isinstance(r, torch.Tensor) else type(r).__name__
+                raise DmpcError(f"{where}: must return a ({tau.shape[0]},) tensor, got {got}")
+            if not r.dtype.is_floating_point:
+                raise DmpcError(f"{where}: returned {r.dtype}; a reward must be a floating tensor (guidance needs "
+                                "its gradient)")
+            if not bool(torch.isfinite(r).all()):
+                raise DmpcError(f"{where}: returned NaN/inf on a planned trajectory")
+            if guided and weight != 0.0:
+                grad = torch.autograd.grad(r.sum(), leaf, allow_unused=True)[0] if r.requires_grad else None
+                if grad is None or not bool((grad != 0).any()):
+                    raise DmpcError(f"{where}: gives guidance no gradient (a detached tensor, .item(), argmax or an "
+                                    f"integer result?); make it differentiable, or set planner.guidance=false")
+    return {k: float(v.mean()) for k, v in result.reward_terms.items()}

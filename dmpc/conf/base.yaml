@@ -20,3 +20,4 @@ run:
   output_dir: null
   video: false
   live: true
+  weight_schedule: {}

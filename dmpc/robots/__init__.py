@@ -33,6 +33,15 @@ Ref = str | Callable[..., Any] | type | object
 
 
 @dataclass(frozen=True)
+class FieldDoc:
+    """What a layout field means: its ``units``, the ``frame`` it is expressed in, a description."""
+
+    units: str
+    frame: str
+    description: str
+
+
+@dataclass(frozen=True)
 class RewardLabel:
     """A scalar per trajectory window computed from a dataset's per-step labels (higher is better).
 
@@ -64,6 +73,7 @@ class RobotEntry:
         finetune_return: ``finetune_return(config)`` -> ``(rows (R, W), layout) -> (R,)`` per-step
             return of executed rows for ``dmpc finetune``.
         render: ``render(env, policy, seconds, path)`` -> the clip's path, for ``dmpc run --video``.
+        field_docs: ``{field: FieldDoc(units, frame, description)}``, for ``dmpc layout``.
         gym_id: the gymnasium id the env is registered under.
     """
 
@@ -78,6 +88,7 @@ class RobotEntry:
     metrics: Ref | None = None
     finetune_return: Ref | None = None
     render: Ref | None = None
+    field_docs: Ref | None = None
     gym_id: str | None = None
     description: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -168,6 +179,12 @@ def layout(name: str) -> Any:
 def control_dt(name: str) -> float:
     """Robot ``name``'s control period in seconds (its config's ``control_dt``)."""
     return float(config_class(name)().control_dt)
+
+
+def field_docs(name: str) -> dict[str, FieldDoc]:
+    """Robot ``name``'s field descriptions (empty when its entry gives none)."""
+    ref = get(name).field_docs
+    return {} if ref is None else dict(resolve(ref, f"robot '{name}' field_docs"))
 
 
 def default_checkpoint(name: str) -> Path:

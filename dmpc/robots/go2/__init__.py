@@ -31,6 +31,7 @@ ROBOT = RobotEntry(
     metrics="dmpc.robots.go2.metrics:Go2Metrics",
     finetune_return="dmpc.robots.go2.returns:tracking_return",
     render="dmpc.robots.go2.render:render_episode",
+    field_docs="dmpc.robots.go2.fields:FIELD_DOCS",
     gym_id=GYM_ID,
 )
 register_robot(ROBOT)

@@ -17,6 +17,7 @@ ROBOT = RobotEntry(
     layout="dmpc.robots.point_mass.dynamics:point_mass_layout",
     recipe="dmpc.robots.point_mass.recipe:PointMassRecipe",
     metrics="dmpc.robots.point_mass.recipe:GoalMetrics",
+    field_docs="dmpc.robots.point_mass.fields:FIELD_DOCS",
     gym_id="dmpc/PointMass-v0",
 )
 register_robot(ROBOT)
