@@ -84,9 +84,18 @@ class TermInfo:
         values = dict(self.validate(params, where))
         if self.kind == "constraint" or self.is_class:
             try:
-                return self.obj(ctx, **values)
+                built = self.obj(ctx, **values)
             except DmpcError as exc:
                 raise DmpcError(f"{where}: {exc}") from None
+            except Exception as exc:  # a plugin's bug: one line naming the key, not a traceback
+                raise DmpcError(f"{where}: building '{self.name}' raised {type(exc).__name__}: {exc}") from None
+            if self.kind == "constraint" and not (callable(getattr(built, "project", None))
+                                                   and callable(getattr(built, "violation", None))):
+                raise DmpcError(f"{where}: constraint '{self.name}' returned {type(built).__name__}, not a "
+                                f"ConstraintSet (with project() and violation())")
+            if self.kind == "reward" and not callable(built):
+                raise DmpcError(f"{where}: reward '{self.name}' built a {type(built).__name__} that is not callable")
+            return built
         fn = self.obj
 
         def term(traj: Any) -> Any:
@@ -183,14 +192,19 @@ def load_entry_points() -> None:
 
 def load_plugin(spec: str, base_dir: Path | None = None) -> None:
     """Import a plugin given as a dotted module name or a path to a .py file (once per file)."""
+    if not isinstance(spec, str) or not spec or "\x00" in spec:
+        raise DmpcError(f"plugins: {spec!r} is not a module name or a file path")
     looks_like_path = spec.endswith(".py") or "/" in spec or "\\" in spec
     if looks_like_path:
-        path = Path(spec).expanduser()
+        from dmpc.io.files import user_path
+
+        path = user_path(spec, "plugins")
         if not path.is_absolute() and base_dir is not None:
             path = base_dir / path
         path = path.resolve()
         if not path.is_file():
-            raise DmpcError(f"plugins: file not found: {spec}")
+            where = f" (relative to {base_dir})" if base_dir is not None and not Path(spec).is_absolute() else ""
+            raise DmpcError(f"plugins: file not found: {spec}{where}")
         if path in _LOADED_PLUGIN_FILES or _module_file_loaded(path):
             return
         mod_name = f"dmpc_plugin_{abs(hash(str(path))):x}"

@@ -157,6 +157,39 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path: Path) -> None:
     assert resumed.history == full.history
 
 
+def test_ctrl_c_saves_the_step_it_stopped_at_and_resume_matches(tmp_path: Path) -> None:
+    """SIGINT at step 7 (save_every 20): the run saves step 7 on its way out; resuming reaches the same weights."""
+    import os
+    import signal
+
+    windows, ids = sinusoid_windows(12)
+    full = train_on_windows(windows, LAYOUT, _cfg(tmp_path / "full"), episode_ids=ids)
+
+    def interrupt(step: int, loss: float) -> None:
+        if step == 7:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt, match="interrupted at step 7"):
+        train_on_windows(windows, LAYOUT, _cfg(tmp_path / "cut"), episode_ids=ids, callback=interrupt)
+    assert load_checkpoint(tmp_path / "cut", "cpu").step == 7
+    resumed = train_on_windows(windows, LAYOUT, _cfg(tmp_path / "cut", resume=True), episode_ids=ids)
+    for a, b in zip(full.wrapper.model.state_dict().values(), resumed.wrapper.model.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)
+
+
+def test_a_flipped_byte_in_the_state_file_is_refused_on_resume(tmp_path: Path) -> None:
+    windows, ids = sinusoid_windows(12)
+    with pytest.raises(_Kill):
+        train_on_windows(windows, LAYOUT, _cfg(tmp_path / "r"), episode_ids=ids, callback=_kill_at(25))
+    path = tmp_path / "r" / STATE_FILE
+    blob = bytearray(path.read_bytes())
+    blob[-40:-36] = bytes(b ^ 0xFF for b in blob[-40:-36])  # inside the last tensor's data
+    path.write_bytes(bytes(blob))
+    with pytest.raises(DmpcError, match="do not match the sha256"):
+        train_on_windows(windows, LAYOUT, _cfg(tmp_path / "r", resume=True), episode_ids=ids)
+
+
 def test_resume_restores_saved_weights_and_optimizer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     windows, ids = sinusoid_windows(12)
     with pytest.raises(_Kill):

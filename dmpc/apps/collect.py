@@ -54,7 +54,6 @@ import os
 import re
 import signal
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator
@@ -68,6 +67,7 @@ import pydantic
 from dmpc import robots
 from dmpc.apps.progress import ProgressView
 from dmpc.apps.rollout import PerEnvPolicy, RolloutInterrupted, rollout
+from dmpc.apps.signals import StopFlag
 from dmpc.errors import DmpcError
 from dmpc.io.dataset import Dataset, DatasetWriter, Episode, first_difference, to_jsonable
 from dmpc.robots.recipes import DemoEpisode, Recipe
@@ -383,33 +383,6 @@ class CollectResult:
         return 60.0 * self.written / self.seconds if self.seconds > 0 else 0.0
 
 
-class _StopFlag:
-    """SIGINT/SIGTERM -> request a stop; a second SIGINT raises KeyboardInterrupt at once."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self.signal: int | None = None
-        self._old: dict[int, Any] = {}
-
-    def __call__(self) -> bool:
-        return self.requested
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.requested and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        self.requested, self.signal = True, signum
-
-    def __enter__(self) -> _StopFlag:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
 def collect(
     out: str | Path,
     episodes: int,
@@ -484,7 +457,7 @@ def collect_with(opts: CollectOptions, recipe: Recipe | None = None) -> CollectR
 
             buffer: dict[int, Episode] = {}
             order = list(todo)
-            with _StopFlag() as stop, ProgressView(opts.progress) as view:
+            with StopFlag() as stop, ProgressView(opts.progress) as view:
                 bar = view.add("collect", total=opts.episodes, completed=skipped)
                 gen = pool.run(todo, specs, stop) if pool is not None else _run_inline(recipe, opts, todo, specs, stop)
                 try:

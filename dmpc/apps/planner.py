@@ -21,6 +21,7 @@ from dmpc.device import resolve_device
 from dmpc.diffusion.schedulers import DDIMScheduler, Scheduler
 from dmpc.errors import DmpcError
 from dmpc.io.checkpoint import LoadedCheckpoint, check_layout, checkpoint_paths, load_checkpoint
+from dmpc.io.files import user_path
 from dmpc.layout import Layout
 from dmpc.sampler import DiffusionSampler
 from dmpc.task import Objective, Task, resolve_layout
@@ -33,7 +34,7 @@ def checkpoint_path(task: Task) -> Path:
     ref = task.spec.checkpoint
     if ref is None:
         return robots.default_checkpoint(task.spec.robot)
-    p = Path(ref).expanduser()
+    p = user_path(ref, "checkpoint")
     candidates = [p] if p.is_absolute() else [task.base_dir / p, Path.cwd() / p, ASSETS / p]
     for c in candidates:
         files = checkpoint_paths(c)

@@ -40,6 +40,7 @@ import torch
 from pydantic import AliasChoices, ConfigDict, Field, field_validator
 
 from dmpc.apps.progress import ProgressView
+from dmpc.apps.signals import StopFlag
 from dmpc.device import resolve_device
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.normalizer import Normalizer
@@ -313,9 +314,12 @@ class _Run:
         self.model.train()
         acc = torch.zeros((), device=self.device)
         acc_n = 0
-        with ProgressView(progress) as view:
+        with ProgressView(progress) as view, StopFlag() as stop:
             bar = view.add("train", total=cfg.steps, completed=self.step, info="loss -  val -")
             while self.step < cfg.steps:
+                if stop():  # Ctrl-C / SIGTERM between two steps: save, so --resume continues from here
+                    self.save()
+                    raise KeyboardInterrupt(f"training interrupted at step {self.step}; saved in {self.out}")
                 lr = learning_rate(cfg, self.step)
                 for g in self.opt.param_groups:
                     g["lr"] = lr

@@ -58,7 +58,7 @@ from dmpc.diffusion.normalizer import Normalizer
 from dmpc.diffusion.schedulers import DDPMScheduler, Scheduler, scheduler_from_config
 from dmpc.diffusion.training import optimizer_step
 from dmpc.errors import DmpcError, unknown
-from dmpc.io.checkpoint import layout_differences, read_metadata
+from dmpc.io.checkpoint import layout_differences, load_checkpoint
 from dmpc.io.dataset import Dataset, dataset_dt
 from dmpc.io.files import ensure_dir, file_sha256, json_sha256
 from dmpc.io.reward_model import FILE_STEM, save_reward_model
@@ -334,7 +334,7 @@ def _prior_settings(cfg: RewardModelConfig) -> tuple[dict[str, Any] | None, Norm
     if cfg.prior is None:
         return None, None
     try:
-        doc = read_metadata(cfg.prior)
+        doc = load_checkpoint(cfg.prior, "cpu").meta  # the weights too: a prior without them is refused here
     except DmpcError as exc:
         raise DmpcError(f"prior: {exc}") from None
     try:

@@ -99,6 +99,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     handler = _load(args.command)[1]
+    previous = _stop_on_sigterm()
     try:
         return handler(args)
     except DmpcError as exc:
@@ -106,9 +107,40 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"dmpc {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the disk or the file system said no: name the path, no traceback
+        if args.debug:
+            raise
+        from dmpc.io.files import disk_error
+
+        print(f"dmpc {args.command}: error: {disk_error(getattr(exc, 'filename', '') or '?', exc)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"dmpc {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        _restore_sigterm(previous)
+
+
+def _stop_on_sigterm() -> Any:
+    """SIGTERM (a scheduler, ``kill``) stops a command like Ctrl-C does: it saves and exits 130."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
+def _restore_sigterm(previous: Any) -> None:
+    import signal
+    import threading
+
+    if previous is not None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # run as a module: use the imported copy, where subcommands register

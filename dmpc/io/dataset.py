@@ -77,7 +77,7 @@ import h5py
 import numpy as np
 
 from dmpc.errors import DmpcError
-from dmpc.io.files import to_jsonable
+from dmpc.io.files import clean_stale_tmp, to_jsonable
 from dmpc.layout import Layout
 
 FORMAT = "dmpc.episodes"
@@ -270,8 +270,13 @@ class DatasetWriter:
 
     # -- opening ---------------------------------------------------------------------------------
     def _create(self, meta: Mapping[str, Any] | None, action_bounds: tuple[Any, Any] | None) -> None:
+        """The file is made under a temporary name and renamed once its header is durable, so a kill
+        while creating leaves either no file or a complete empty dataset (never a stub that resume and a
+        rerun both refuse)."""
+        clean_stale_tmp(self.path.parent, self.path.name)
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         try:
-            f = h5py.File(self.path, "w-")
+            f = h5py.File(tmp, "w-")
         except OSError as exc:
             raise DmpcError(f"{self.path}: cannot create dataset file ({exc})") from None
         self._file = f
@@ -286,6 +291,12 @@ class DatasetWriter:
             f.create_dataset("action_high", data=np.asarray(action_bounds[1], dtype=np.float32))
         f.create_group(EPISODES)
         self._durable()
+        try:
+            os.replace(tmp, self.path)  # the open handle follows the file (POSIX)
+        except OSError as exc:
+            f.close()
+            tmp.unlink(missing_ok=True)
+            raise DmpcError(f"{self.path}: cannot create dataset file ({exc})") from None
 
     def _open_existing(self) -> None:
         try:
@@ -356,6 +367,7 @@ class DatasetWriter:
         """
         ep = episode if episode is not None else Episode(**fields)
         arrays = _validate(ep, self.layout)
+        self._check_space(sum(a.nbytes for a in arrays.values()))
         index = self._next
         name = f"ep_{index:06d}"
         grp = self.file[EPISODES]
@@ -381,6 +393,19 @@ class DatasetWriter:
         if spec_index >= 0:
             self._spec_indices.add(spec_index)
         return index
+
+    def _check_space(self, nbytes: int) -> None:
+        """Refuse to write an episode the disk cannot hold (HDF5 may crash the process on a full disk;
+        this keeps the file as it is and names the problem instead)."""
+        import shutil
+
+        try:
+            free = shutil.disk_usage(self.path.parent).free
+        except OSError:
+            return
+        if free < 2 * nbytes + (8 << 20):
+            raise DmpcError(f"{self.path}: disk full ({free / 2**20:.1f} MiB free, an episode needs about "
+                            f"{nbytes / 2**20:.1f} MiB); the {len(self)} episodes written stay readable")
 
     def _durable(self) -> None:
         f = self.file

@@ -55,6 +55,18 @@ def disk_errors(path: str | Path) -> Iterator[None]:
         raise disk_error(path, exc) from None
 
 
+def user_path(ref: str | Path, what: str) -> Path:
+    """A path the user wrote (``~`` expanded), or a one-line DmpcError naming ``what`` for an unusable one
+    (a NUL byte, an unknown ``~user``)."""
+    text = str(ref)
+    if not text or "\x00" in text:
+        raise DmpcError(f"{what}: {text!r} is not a usable path")
+    try:
+        return Path(text).expanduser()
+    except RuntimeError as exc:  # ~nosuchuser/...
+        raise DmpcError(f"{what}: {text}: {exc}") from None
+
+
 def ensure_dir(path: str | Path) -> Path:
     """Create folder ``path`` (and its parents); a file in the way or no permission is a DmpcError."""
     p = Path(path)

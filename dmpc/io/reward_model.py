@@ -32,7 +32,7 @@ from dmpc.io.checkpoint import (
     strip_prefix,
     write_pair,
 )
-from dmpc.io.files import utc_now
+from dmpc.io.files import user_path, utc_now
 from dmpc.layout import Layout
 from dmpc.models.reward_net import RewardModel, RewardNet
 
@@ -46,7 +46,7 @@ SHIPPED_DIR = REWARD_MODELS
 def resolve_reward_model_path(ref: str | Path) -> Path:
     """Where ``ref`` is: as written (absolute, or relative to the working directory), else a shipped model
     ``SHIPPED_DIR / ref`` (so ``checkpoint: base_height`` finds ``dmpc/assets/reward_models/base_height``)."""
-    p = Path(ref).expanduser()
+    p = user_path(ref, "reward model")
     candidates = [p] if p.is_absolute() else [Path.cwd() / p, SHIPPED_DIR / p]
     for c in candidates:
         files = checkpoint_paths(c)

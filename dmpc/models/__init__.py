@@ -16,6 +16,7 @@ from __future__ import annotations
 import inspect
 from typing import Any
 
+import torch
 from torch import nn
 
 from dmpc.diffusion.denoiser import MLPDenoiser
@@ -52,6 +53,10 @@ def model_arguments(name: str) -> dict[str, Any]:
     return {p: v.default for p, v in params.items() if p not in ("horizon", "dim", "self")}
 
 
+#: The largest model build_model makes (2e9 parameters: 8 GB of float32 weights).
+MAX_PARAMETERS = 2_000_000_000
+
+
 def build_model(name: str, horizon: int, dim: int, **kwargs: Any) -> nn.Module:
     """Build denoiser ``name`` for trajectories of ``horizon`` steps (L = H + 1) and width ``dim``.
 
@@ -72,9 +77,15 @@ def build_model(name: str, horizon: int, dim: int, **kwargs: Any) -> nn.Module:
     bound.apply_defaults()
     full = {k: _jsonable(v) for k, v in bound.arguments.items() if k not in ("horizon", "dim")}
     try:
+        with torch.device("meta"):  # count the parameters first, so a huge width fails here, not in malloc
+            probe = cls(int(horizon), int(dim), **full)
+        n = sum(p.numel() for p in probe.parameters())
+        if n > MAX_PARAMETERS:
+            raise DmpcError(f"model '{name}': {n:,} parameters with {full}; dmpc builds at most "
+                            f"{MAX_PARAMETERS:,} (a typo in a width?)")
         model = cls(int(horizon), int(dim), **full)
-    except TypeError as exc:  # e.g. a string where a number belongs
-        raise DmpcError(f"model '{name}': {exc}") from None
+    except (TypeError, ValueError, RuntimeError) as exc:  # e.g. a string where a number belongs
+        raise DmpcError(f"model '{name}': {type(exc).__name__}: {exc}") from None
     model.build_spec = {"name": name, "horizon": int(horizon), "dim": int(dim), "kwargs": full}
     return model
 
