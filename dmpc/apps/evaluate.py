@@ -71,6 +71,9 @@ class EpisodeSummary:
     failures: dict[str, int] = field(default_factory=dict)  # by kind, and by kind:where (term)
     first_failure: str | None = None
     unscored_windows: int = 0  # executed windows left out of reward_terms_executed (a term failed on them)
+    reward_contributions: dict[str, dict[str, float | None]] = field(default_factory=dict)
+    consistency_rms: dict[str, float] = field(default_factory=dict)  # state field -> planned vs executed RMS
+    term_fields: dict[str, list[str]] = field(default_factory=dict)  # the fields each term reads
     joint_means: dict[str, float] = field(default_factory=dict)
     overrides: list[str] = field(default_factory=list)
     video: str | None = None  # the clip of the first episode, when one was rendered
@@ -124,6 +127,7 @@ class MPCPolicy:
         self.controller, self.device = controller, device
         self.before_act, self.after_act = before_act, after_act
         self.tick = 0
+        self.last_states = np.zeros((0, 0))  # (E, S) the states of the tick being acted on
 
     def _tensor(self, states: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(states, dtype=torch.float32, device=self.device)
@@ -133,6 +137,7 @@ class MPCPolicy:
         self.controller.reset(self._tensor(states))
 
     def act(self, states: np.ndarray, observations: list[Any], infos: list[dict[str, Any]]) -> np.ndarray:
+        self.last_states = states
         if self.before_act is not None:
             self.before_act(self.tick)
         action = self.controller.act(self._tensor(states))
@@ -189,6 +194,77 @@ class _Scores:
             self.viol_executed.append(float(self.objective.constraints.violation(kept).max()))
 
 
+class _Consistency:
+    """How closely the robot followed its plans: per state field, the RMS between the planned state of the
+    tick a plan row belongs to and the state actually observed at that tick (alive envs, while the
+    plan covers the tick: row index 1..H)."""
+
+    def __init__(self, layout: Any) -> None:
+        self.layout = layout
+        self.state_cols = layout.indices("state")
+        self.sq = np.zeros(len(self.state_cols))
+        self.count = 0
+
+    def tick(self, controller: MPCController, states: np.ndarray, alive: list[bool]) -> None:
+        """``states`` (E, S): what the controller was given at this tick (before acting on it)."""
+        plan = controller.active_plan
+        if plan is None:
+            return
+        i = plan.index(controller.tick - 1)  # the tick just acted on
+        if not 1 <= i <= plan.horizon:
+            return
+        planned = plan.trajectory[:, i, self.state_cols].detach().cpu().numpy().astype(np.float64)
+        keep = np.asarray(alive, dtype=bool)
+        if keep.any():
+            self.sq += ((planned[keep] - states[keep]) ** 2).sum(axis=0)
+            self.count += int(keep.sum())
+
+    def rms(self) -> dict[str, float]:
+        if not self.count:
+            return {}
+        per_col = np.sqrt(self.sq / self.count)
+        out = {}
+        for f in self.layout.fields:
+            if f.kind == "state":
+                cols = [self.state_cols.index(c) for c in self.layout.index(f.name)]
+                out[f.name] = float(np.sqrt(np.mean(per_col[cols] ** 2)))
+        return out
+
+
+def term_fields(objective: Any, layout: Any, length: int, dt: float) -> dict[str, list[str]]:
+    """The layout fields each reward term reads: those where its gradient at a random trajectory is not 0."""
+    tau = torch.randn(4, length, layout.dim).requires_grad_(True)
+    out: dict[str, list[str]] = {}
+    for name, _, fn in getattr(objective.reward, "_entries", []):
+        try:
+            with torch.enable_grad():
+                r = fn(Trajectory(tau, layout, dt))
+                grad = torch.autograd.grad(r.sum(), tau, allow_unused=True)[0] if r.requires_grad else None
+        except Exception:  # noqa: BLE001 - a term that fails here is reported where it plans
+            grad = None
+        if grad is None:
+            out[name] = []
+            continue
+        used = (grad != 0).any(dim=(0, 1))
+        out[name] = [f.name for f in layout.fields if bool(used[layout.index(f.name)].any())]
+    return out
+
+
+def contributions(weights: dict[str, float], planned: dict[str, float],
+                  executed: dict[str, float]) -> dict[str, dict[str, float | None]]:
+    """Per term: weight, planned and executed value, weight x value, and its share of sum |weight x value|."""
+    out: dict[str, dict[str, float | None]] = {}
+    for which, values in (("planned", planned), ("executed", executed)):
+        weighted = {k: weights.get(k, 1.0) * v for k, v in values.items()}
+        total = sum(abs(v) for v in weighted.values())
+        for k, v in values.items():
+            row = out.setdefault(k, {"weight": weights.get(k, 1.0)})
+            row[which] = v
+            row[f"{which}_weighted"] = weighted[k]
+            row[f"{which}_share"] = abs(weighted[k]) / total if total > 0 else None
+    return out
+
+
 def _weight_schedule(task: Task, reward: Any, controller: MPCController, dt: float) -> Callable[[int], None] | None:
     """The per-tick hook that applies ``run.weight_schedule`` (a change makes the next plan cold)."""
     run = task.spec.run
@@ -223,6 +299,7 @@ class _Run:
         self.loop_time = 0.0
         self.stats: list[dict[str, Any]] = []
         self.steps = int(round(task.spec.run.seconds / planner.dt))
+        self.consistency = _Consistency(layout)
 
     def batch(self, first: int, envs: list[Any], csv_rows: list[list[Any]],
               on_tick: Callable[[dict[str, Any]], None] | None,
@@ -252,8 +329,12 @@ class _Run:
 
         reward = planner.objective.reward
         base_weights = dict(reward.weights) if spec.run.weight_schedule else {}
+        def after_act(ctrl: MPCController) -> None:
+            self.scores.plan(ctrl)
+            self.consistency.tick(ctrl, policy.last_states, alive)
+
         policy = MPCPolicy(controller, planner.device,
-                           before_act=_weight_schedule(self.task, reward, controller, dt), after_act=self.scores.plan)
+                           before_act=_weight_schedule(self.task, reward, controller, dt), after_act=after_act)
         t0 = time.perf_counter()
         try:
             out = rollout(envs, policy, self.steps, seeds=[spec.seed * 10_007 + first + i for i in range(n)],
@@ -318,11 +399,16 @@ def _summarize(run: _Run) -> EpisodeSummary:
     p99 = float(np.percentile(latencies, 99)) if latencies else 0.0
     warm = [x for s in stats_all for x, cold in zip(s.get("latency_ms", []), s.get("latency_cold", []), strict=True)
             if not cold]
+    planned = {k: float(np.mean(v)) for k, v in scores.planned.items()}
+    executed = {k: float(np.mean(v)) for k, v in scores.executed.items()}
+    weights = dict(getattr(run.planner.objective.reward, "weights", {}))
     return EpisodeSummary(
         task=spec.name, episodes=episodes, seconds=spec.run.seconds,
         stability=1.0 - falls / max(episodes, 1), falls=falls, measures=run.metrics.summary(),
-        reward_terms_planned={k: float(np.mean(v)) for k, v in scores.planned.items()},
-        reward_terms_executed={k: float(np.mean(v)) for k, v in scores.executed.items()},
+        reward_terms_planned=planned, reward_terms_executed=executed,
+        reward_contributions=contributions(weights, planned, executed),
+        consistency_rms=run.consistency.rms(),
+        term_fields=term_fields(run.planner.objective, run.planner.layout, H + 1, dt),
         violation_planned_max=float(max(scores.viol_planned, default=0.0)),
         violation_executed_max=float(max(scores.viol_executed, default=0.0)),
         plan_latency_ms_p50=p50, plan_latency_ms_p99=p99,

@@ -83,6 +83,15 @@ def print_summary(summary: Any, out: Path, robot: str = "go2") -> None:
     for name, v in s.reward_terms_planned.items():
         ex = s.reward_terms_executed.get(name)
         table.add_row(f"reward {name} (planned / executed)", f"{v:.4g} / {_fmt(ex, '.4g')}")
+        c = s.reward_contributions.get(name, {})
+        if c:
+            table.add_row(f"  weight {c['weight']:g} x value, share (planned / executed)",
+                          f"{_fmt(c.get('planned_weighted'), '.4g')} ({_fmt(c.get('planned_share'), '.0%')}) / "
+                          f"{_fmt(c.get('executed_weighted'), '.4g')} ({_fmt(c.get('executed_share'), '.0%')})")
+    read = sorted({f for fields in s.term_fields.values() for f in fields if f in s.consistency_rms})
+    for f in read:
+        terms = ", ".join(t for t, fields in s.term_fields.items() if f in fields)
+        table.add_row(f"plan vs executed RMS: {f} (read by {terms})", f"{s.consistency_rms[f]:.4g}")
     table.add_row("constraint violation max (planned / executed)",
                   f"{s.violation_planned_max:.2e} / {s.violation_executed_max:.2e}")
     table.add_row("plan latency p50 / p99 (ms)", f"{s.plan_latency_ms_p50:.1f} / {s.plan_latency_ms_p99:.1f}")

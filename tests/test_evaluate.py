@@ -1,0 +1,89 @@
+"""The closed-loop measures of `dmpc run` on the point mass, with planners whose plans are known exactly:
+plan-execution consistency, weighted per-term contributions, the fields each term reads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from dmpc import robots
+from dmpc.apps.evaluate import contributions, run_episodes
+from dmpc.apps.planner import Planner
+from dmpc.robots.point_mass import PointMass, point_mass_layout
+from dmpc.task import load_task
+
+
+@dataclass
+class _Result:
+    trajectory: torch.Tensor
+    reward_terms: dict[str, torch.Tensor]
+
+
+class DynamicsPlanner:
+    """Plans a constant force ``force`` from s0 through the true point-mass dynamics (H = 11).
+
+    ``bias`` adds an error to every planned position (the robot then cannot follow the plan)."""
+
+    horizon = 12
+
+    def __init__(self, force: tuple[float, float], bias: float = 0.0) -> None:
+        self.force = torch.tensor(force, dtype=torch.float64)
+        self.bias = bias
+        self.system = PointMass()
+
+    def plan(self, s0: torch.Tensor, warm_start: Any = None, skip_steps: int = 0, generator: Any = None,
+             warm_rows: Any = None) -> _Result:
+        E = s0.shape[0]
+        actions = self.force.expand(E, self.horizon, 2)
+        rows = self.system.rollout(s0.to(torch.float64), actions).to(torch.float32)  # (E, 12, 6)
+        rows[:, 1:, 0:2] += self.bias
+        return _Result(rows, {"home": -rows[:, :, 0:2].pow(2).sum(-1).mean(-1)})
+
+
+def _run(tmp_path: Path, planner: DynamicsPlanner) -> Any:
+    task_file = tmp_path / "pm.yaml"
+    task_file.write_text("defaults: [base, _self_]\nname: pm\nrobot: point_mass\n"
+                         "rewards:\n  home: {term: field_target_l2, weight: 2.0, params: {field: pos, target: 0.0}}\n"
+                         "  still: {term: field_target_l2, weight: 0.5, params: {field: vel, target: 0.0}}\n"
+                         "planner: {cache_skip: 0}\n"
+                         "env: {max_steps: 1000}\nrun: {episodes: 2, num_envs: 2, seconds: 3.0, live: false}\n")
+    task = load_task(task_file)
+    layout = point_mass_layout()
+    objective = task.build_objective(layout, 12, 0.1)
+    p = Planner(sampler=planner, objective=objective, layout=layout, horizon=11, dt=0.1,  # type: ignore[arg-type]
+                device=torch.device("cpu"))
+    return run_episodes(task, p, tmp_path / "out", env_factory=lambda cfg: robots.make("point_mass", cfg))
+
+
+def test_a_plan_executed_exactly_is_perfectly_consistent(tmp_path: Path) -> None:
+    summary = _run(tmp_path, DynamicsPlanner((0.5, -0.2)))
+    assert set(summary.consistency_rms) == {"pos", "vel"}
+    assert max(summary.consistency_rms.values()) < 1e-5  # float32 plan vs the float64 env
+
+
+def test_a_plan_the_robot_cannot_follow_shows_its_error(tmp_path: Path) -> None:
+    summary = _run(tmp_path, DynamicsPlanner((0.5, -0.2), bias=0.1))
+    rms = summary.consistency_rms
+    assert rms["pos"] == pytest.approx(0.1, rel=1e-3) and rms["vel"] < 1e-5
+
+
+def test_contributions_weight_value_and_share(tmp_path: Path) -> None:
+    summary = _run(tmp_path, DynamicsPlanner((0.5, -0.2)))
+    c = summary.reward_contributions
+    assert c["home"]["weight"] == 2.0 and c["still"]["weight"] == 0.5
+    assert c["home"]["executed_weighted"] == pytest.approx(2.0 * summary.reward_terms_executed["home"])
+    assert c["home"]["executed_share"] + c["still"]["executed_share"] == pytest.approx(1.0)
+    assert summary.term_fields == {"home": ["pos"], "still": ["vel"]}
+
+
+def test_contributions_by_hand() -> None:
+    c = contributions({"a": 2.0, "b": -1.0}, {"a": 1.0, "b": 3.0}, {"a": -0.5})
+    assert c["a"]["planned_weighted"] == 2.0 and c["b"]["planned_weighted"] == -3.0
+    assert c["a"]["planned_share"] == pytest.approx(0.4) and c["b"]["planned_share"] == pytest.approx(0.6)
+    assert c["a"]["executed_share"] == 1.0 and "executed" not in c["b"]
+    assert np.isclose(c["a"]["executed_weighted"], -1.0)
