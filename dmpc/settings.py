@@ -23,7 +23,7 @@ class Settings(pydantic.BaseModel):
     the key an error names), e.g. ``"env.randomization"``.
     """
 
-    model_config = pydantic.ConfigDict(extra="forbid")
+    model_config = pydantic.ConfigDict(extra="forbid", allow_inf_nan=False)
     source: ClassVar[str] = ""
     section: ClassVar[str] = ""
 

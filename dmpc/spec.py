@@ -19,7 +19,7 @@ _NUMBERS = (int, float, int | None, float | None, float | int)
 class _Strict(BaseModel):
     """Unknown keys refused; a number field refuses ``true``/``false`` (pydantic would read them as 1/0)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     @field_validator("*", mode="before")
     @classmethod

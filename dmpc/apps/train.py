@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import torch
-from pydantic import AliasChoices, ConfigDict, Field, field_validator
+from pydantic import AliasChoices, ConfigDict, Field, field_validator, model_validator
 
 from dmpc.apps.progress import ProgressView
 from dmpc.apps.signals import StopFlag
@@ -75,7 +75,7 @@ RESUME_FREE_FIELDS = frozenset({"out", "device", "save_every", "log_every", "val
 class TrainConfig(Settings):
     """Settings of one pretraining run; unknown keys are refused. Each field is a `dmpc train` flag."""
 
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, allow_inf_nan=False)
     source: ClassVar[str] = "train config"
 
     dataset: str | None = Field(None, description="HDF5 episode file (dmpc.io.dataset.Dataset); not used by "
@@ -121,6 +121,13 @@ class TrainConfig(Settings):
         if v not in model_names():
             raise ValueError(f"unknown model '{v}'; valid: {', '.join(model_names())}")
         return v
+
+    @model_validator(mode="after")
+    def _resume_or_overwrite(self) -> TrainConfig:
+        if self.resume and self.overwrite:
+            raise ValueError("resume and overwrite exclude each other: resume continues the run in out, "
+                             "overwrite starts it afresh")
+        return self
 
     @property
     def window(self) -> int:

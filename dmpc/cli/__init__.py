@@ -63,9 +63,16 @@ def _load(name: str) -> tuple[ArgsBuilder, Handler]:
     return _REGISTERED[name]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (``dmpc run: error: ... (see dmpc run --help)``), exit 2."""
+
+    def error(self, message: str) -> Any:  # noqa: D401 - argparse's hook
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser; subcommand arguments are added for ``only`` (None: for every subcommand)."""
-    parser = argparse.ArgumentParser(prog="dmpc", description="Diffusion-MPC: plan with a trajectory-diffusion prior")
+    parser = _Parser(prog="dmpc", description="Diffusion-MPC: plan with a trajectory-diffusion prior")
     parser.add_argument("--debug", action="store_true", help="print the traceback of an error instead of one line")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_text) in SUBCOMMANDS.items():

@@ -186,11 +186,11 @@ class CompositeReward:
             except Exception as exc:  # a plugin's bug: this plan fails, control goes on (and says where)
                 raise RewardTermRaised(name, exc) from exc
             if not isinstance(r, torch.Tensor):
-                raise RewardShapeError(name, f"reward term '{name}' returned {type(r).__name__}, expected a tensor "
-                                             f"of shape ({batch},)")
+                raise RewardShapeError(name, f"rewards.{name}: reward term '{name}' returned {type(r).__name__}, "
+                                             f"expected a tensor of shape ({batch},)")
             if r.shape != (batch,):
-                raise RewardShapeError(name, f"reward term '{name}' returned shape {tuple(r.shape)}, "
-                                             f"expected ({batch},)")
+                raise RewardShapeError(name, f"rewards.{name}: reward term '{name}' returned shape "
+                                             f"{tuple(r.shape)}, expected ({batch},)")
             values[name] = r
         if self.check_finite and values:
             self._check_finite(values, batch)
