@@ -13,7 +13,6 @@ import shutil
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO, run_cli
 
 PLUGINS = {
@@ -116,7 +115,8 @@ def ws(tmp_path_factory: pytest.TempPathFactory) -> Path:
                  "bad_init"):
         _task(root, term, t + f"plugins: [p_terms.py]\nrewards:\n  {term}x:\n    term: {term}\n")
     _task(root, "bad_builder", t + "plugins: [p_terms.py]\nconstraints:\n  bb:\n    type: bad_builder\n")
-    _task(root, "box_inverted", t + "constraints:\n  jl:\n    type: box\n    params: {field: q, low: 1.0, high: -1.0}\n")
+    _task(root, "box_inverted",
+          t + "constraints:\n  jl:\n    type: box\n    params: {field: q, low: 1.0, high: -1.0}\n")
     _task(root, "neural_tilde", t + "rewards:\n  h:\n    term: neural_reward\n    params: "
                                     "{checkpoint: '~nosuchuser_dmpc/m'}\n")
     _task(root, "neural_missing", t + "rewards:\n  h:\n    term: neural_reward\n    params: {checkpoint: nowhere}\n")
@@ -135,7 +135,7 @@ WALK = "{ws}/tasks/walk.yaml"
 NC = "--no-checkpoint"
 
 CASES: list[tuple[str, list[str], str]] = [
-    # -- task files ------------------------------------------------------------------------------------
+    # -- task files ------------------------------------------------------------------------------------------
     ("missing-task", ["validate", "{ws}/tasks/nope.yaml"], "task file not found"),
     ("not-yaml", ["validate", "{ws}/a_file"], "must be a .yaml file"),
     ("malformed-yaml", ["validate", "{ws}/tasks/malformed.yaml"], "malformed.yaml:5:1"),
@@ -151,7 +151,7 @@ CASES: list[tuple[str, list[str], str]] = [
     ("oc-env", ["validate", "{ws}/tasks/env_leak.yaml"], "resolver 'oc.env' is not allowed"),
     ("python-tag", ["validate", "{ws}/tasks/pytag.yaml"], "pytag.yaml"),
     ("bad-override-syntax", ["validate", WALK, "planner.n_candidates=[1,", NC], "walk.yaml"),
-    # -- rewards -----------------------------------------------------------------------------------------
+    # -- rewards ---------------------------------------------------------------------------------------------
     ("reward-term-unknown", ["validate", WALK, "rewards.tracking.term=nope", NC], "rewards.tracking.term"),
     ("reward-term-typo", ["validate", WALK, "rewards.tracking.term=velocity_tracking_ex", NC], "did you mean"),
     ("reward-weight-text", ["validate", WALK, "rewards.tracking.weight=abc", NC], "rewards.tracking.weight"),
@@ -176,7 +176,7 @@ CASES: list[tuple[str, list[str], str]] = [
     ("reward-raises-in-init", ["validate", "{ws}/tasks/bad_init.yaml"], "rewards.bad_initx.params: building"),
     ("neural-tilde", ["validate", "{ws}/tasks/neural_tilde.yaml"], "~nosuchuser_dmpc"),
     ("neural-missing", ["validate", "{ws}/tasks/neural_missing.yaml"], "reward model not found: nowhere"),
-    # -- constraints ---------------------------------------------------------------------------------------
+    # -- constraints -----------------------------------------------------------------------------------------
     ("constraint-type", ["validate", WALK, "constraints.joint_limits.type=nope", NC], "constraints.joint_limits.type"),
     ("constraint-param", ["validate", WALK, "constraints.joint_limits.params.bogus=1", NC],
      "constraints.joint_limits.params.bogus"),
@@ -186,7 +186,7 @@ CASES: list[tuple[str, list[str], str]] = [
     ("constraint-builder-dict", ["validate", "{ws}/tasks/bad_builder.yaml", NC], "not a ConstraintSet"),
     ("constraint-enabled-text", ["validate", WALK, "constraints.joint_limits.enabled=maybe", NC],
      "constraints.joint_limits.enabled"),
-    # -- planner -------------------------------------------------------------------------------------------
+    # -- planner ---------------------------------------------------------------------------------------------
     ("n-candidates-0", ["validate", WALK, "planner.n_candidates=0", NC], "planner.n_candidates"),
     ("n-candidates-neg", ["validate", WALK, "planner.n_candidates=-3", NC], "planner.n_candidates"),
     ("n-candidates-text", ["validate", WALK, "planner.n_candidates=abc", NC], "planner.n_candidates"),
@@ -233,7 +233,7 @@ CASES: list[tuple[str, list[str], str]] = [
     ("checkpoint-horizon", ["validate", WALK, "planner.horizon=7"], "trained with H = 11"),
     ("checkpoint-ddpm-steps", ["validate", WALK, "planner.steps=5", "planner.cache_skip=2"], "DDPM runs the 10"),
     ("checkpoint-ddim-steps", ["validate", WALK, "planner.scheduler=ddim", "planner.steps=20"], "at most the 10"),
-    # -- plugins -----------------------------------------------------------------------------------------------
+    # -- plugins ---------------------------------------------------------------------------------------------
     ("plugin-missing", ["validate", "{ws}/tasks/missing_plugin.yaml"], "plugins: file not found: nosuch_plugin.py"),
     ("plugin-module-missing", ["validate", "{ws}/tasks/missing_module.yaml"], "no module named"),
     ("plugin-tilde", ["validate", "{ws}/tasks/tilde_plugin.yaml"], "~nosuchuser_dmpc"),
@@ -241,7 +241,7 @@ CASES: list[tuple[str, list[str], str]] = [
     ("plugin-import-error", ["validate", "{ws}/tasks/raise_import.yaml"], "failed to import"),
     ("plugins-cmd-missing", ["plugins", "--plugin", "{ws}/nosuch.py"], "plugins: file not found"),
     ("plugins-cmd-task", ["plugins", "--task", "{ws}/tasks/nope.yaml"], "task file not found"),
-    # -- dmpc run -------------------------------------------------------------------------------------------------
+    # -- dmpc run --------------------------------------------------------------------------------------------
     ("run-out-is-file", ["run", WALK, "run.seconds=0.1", "--out", "{ws}/a_file", "--no-live"], "a_file"),
     ("run-out-under-file", ["run", WALK, "run.seconds=0.1", "--out", "{ws}/a_file/sub", "--no-live"], "a_file"),
     ("run-out-unwritable", ["run", WALK, "run.seconds=0.1", "--out", "/proc/dmpc_cannot", "--no-live"], "/proc"),
@@ -252,7 +252,7 @@ CASES: list[tuple[str, list[str], str]] = [
     ("run-unknown-flag", ["run", WALK, "--fast"], "unrecognized arguments: --fast"),
     ("run-no-task", ["run"], "required"),
     ("unknown-command", ["banana"], "invalid choice"),
-    # -- dmpc train ------------------------------------------------------------------------------------------------
+    # -- dmpc train ------------------------------------------------------------------------------------------
     ("train-no-dataset", ["train", "--out", "{ws}/t1"], "dataset: required"),
     ("train-dataset-missing", ["train", "--dataset", "{ws}/nope.h5", "--out", "{ws}/t2"], "file not found"),
     ("train-dataset-dir", ["train", "--dataset", "{ws}/data_dir", "--out", "{ws}/t3"], "is a folder"),
@@ -265,12 +265,12 @@ CASES: list[tuple[str, list[str], str]] = [
     ("train-config-missing", ["train", "--config", "{ws}/nope.yaml"], "--config: file not found"),
     ("train-config-list", ["train", "--config", "{ws}/cfg_list.yaml"], "expected a mapping"),
     ("train-flag-typo", ["train", "--btach-size", "3"], "unrecognized arguments: --btach-size"),
-    # -- dmpc train-reward ---------------------------------------------------------------------------------------------
+    # -- dmpc train-reward -----------------------------------------------------------------------------------
     ("reward-label", ["train-reward", "--dataset", "{ws}/nope.h5", "--label", "height"], "unknown label 'height'"),
     ("reward-dataset-missing", ["train-reward", "--dataset", "{ws}/nope.h5"], "dataset: file not found"),
     ("reward-kernel-even", ["train-reward", "--dataset", "{ws}/nope.h5", "--kernel-size", "4"], "kernel_size"),
     ("reward-prior-missing", ["train-reward", "--dataset", "{ws}/not_hdf5.h5", "--prior", "{ws}/nowhere"], "prior"),
-    # -- dmpc finetune ----------------------------------------------------------------------------------------------------
+    # -- dmpc finetune ---------------------------------------------------------------------------------------
     ("ft-temperature", ["finetune", "--checkpoint", "c", "--temperature", "0"], "temperature"),
     ("ft-top-k", ["finetune", "--checkpoint", "c", "--top-k", "200", "--batch-size", "100"], "top_k: 200 exceeds"),
     ("ft-mix-no-dataset", ["finetune", "--checkpoint", "c", "--mix-ratio", "0.5"], "mix_ratio"),
@@ -278,7 +278,7 @@ CASES: list[tuple[str, list[str], str]] = [
     ("ft-no-checkpoint", ["finetune"], "checkpoint: required"),
     ("ft-checkpoint-missing", ["finetune", "--checkpoint", "{ws}/nowhere", "--out", "{ws}/ft1"], "checkpoint"),
     ("ft-resume-nothing", ["finetune", "--checkpoint", "c", "--resume", "--out", "{ws}/ft2"], "no saved run"),
-    # -- dmpc collect --------------------------------------------------------------------------------------------------------
+    # -- dmpc collect ----------------------------------------------------------------------------------------
     ("collect-episodes-0", ["collect", "--out", "{ws}/c.h5", "-n", "0"], "'episodes'"),
     ("collect-vx-inverted", ["collect", "--out", "{ws}/c.h5", "-n", "1", "--vx", "1,-1"], "'vx': inverted range"),
     ("collect-vx-range", ["collect", "--out", "{ws}/c.h5", "-n", "1", "--vx=-2,1"], "demonstrator's range"),
@@ -291,7 +291,7 @@ CASES: list[tuple[str, list[str], str]] = [
      "plugins: file not found"),
     ("collect-env-section", ["collect", "--out", "{ws}/c.h5", "-n", "1", "--env", "terrain=flat", "--env",
                              "terrain.x=1"], "--env terrain.x"),
-    # -- dmpc layout ------------------------------------------------------------------------------------------------------------
+    # -- dmpc layout -----------------------------------------------------------------------------------------
     ("layout-robot", ["layout", "--robot", "go3"], "unknown robot 'go3'"),
     ("layout-plugin", ["layout", "--plugin", "{ws}/nope.py"], "plugins: file not found"),
 ]
