@@ -183,7 +183,7 @@ def test_one_iteration_changes_the_weights_and_writes_state(prior: Path, tmp_pat
 def test_resume_after_an_interrupt_continues_the_saved_iteration(prior: Path, tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     full = finetune(_cfg(prior, tmp_path / "full", iterations=2))
-    real = ft.rollout
+    real = ft.rollout_planner
     calls = {"n": 0}
 
     def interrupted(*args: Any, **kwargs: Any) -> Any:
@@ -192,10 +192,10 @@ def test_resume_after_an_interrupt_continues_the_saved_iteration(prior: Path, tm
             raise KeyboardInterrupt  # killed during the second iteration's rollout
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(ft, "rollout", interrupted)
+    monkeypatch.setattr(ft, "rollout_planner", interrupted)
     with pytest.raises(KeyboardInterrupt):
         finetune(_cfg(prior, tmp_path / "cut", iterations=2))
-    monkeypatch.setattr(ft, "rollout", real)
+    monkeypatch.setattr(ft, "rollout_planner", real)
     saved = json.loads((tmp_path / "cut" / "returns.json").read_text())
     assert [h["iteration"] for h in saved] == [1]  # the first iteration survived, the second is lost
     with pytest.raises(DmpcError, match="resume: the config differs .* lr"):

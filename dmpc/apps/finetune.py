@@ -59,11 +59,14 @@ import torch
 from pydantic import Field
 
 from dmpc import robots
+from dmpc.apps.evaluate import MPCPolicy
+from dmpc.apps.planner import build_planner
 from dmpc.apps.progress import ProgressView, sparkline
+from dmpc.apps.rollout import rollout as run_envs
 from dmpc.device import resolve_device
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.normalizer import Normalizer
-from dmpc.diffusion.schedulers import DDPMScheduler
+from dmpc.diffusion.schedulers import DDPMScheduler, scheduler_from_config
 from dmpc.diffusion.training import ema_update, optimizer_step, x0_loss
 from dmpc.errors import DmpcError
 from dmpc.io import run_state
@@ -72,17 +75,21 @@ from dmpc.io.checkpoint import (
     LoadedCheckpoint,
     check_layout,
     checkpoint_paths,
+    layout_differences,
     load_checkpoint,
     read_metadata,
     save_checkpoint,
     state_tensors,
     strip_prefix,
 )
+from dmpc.io.dataset import Dataset
 from dmpc.io.files import atomic_write_bytes, json_sha256, utc_now
 from dmpc.io.windows import WindowSet
 from dmpc.layout import Layout
 from dmpc.models import build_model, model_arguments, model_names
+from dmpc.mpc.runtime import MPCController
 from dmpc.settings import Settings
+from dmpc.task import load_task, resolve_layout
 
 STATE_FILE = "finetune_state.safetensors"
 RETURNS_FILE = "returns.json"
@@ -351,9 +358,6 @@ class ReplayBuffer:
 
 def dataset_windows(path: str, length: int, layout: Layout, spec: ReturnSpec) -> WindowSet:
     """Every window of the pretraining dataset, scored like the rollouts (a fall: the episode terminated)."""
-    from dmpc.io.checkpoint import layout_differences
-    from dmpc.io.dataset import Dataset
-
     if not Path(path).is_file():
         raise DmpcError(f"dataset: file not found: {path}")
     ds = Dataset(path)
@@ -386,16 +390,12 @@ class RolloutResult:
     nonfinite_plans: int = 0
 
 
-def rollout(planner: Any, task: Any, envs: list[Any], *, seconds: float, seeds: list[int], planner_seed: int,
+def rollout_planner(planner: Any, task: Any, envs: list[Any], *, seconds: float, seeds: list[int], planner_seed: int,
             on_tick: Callable[[int, int], None] | None = None) -> RolloutResult:
     """The planner in lockstep MPC on ``envs`` (reset with ``seeds``) for ``seconds``; every step recorded.
 
     A segment's rows are ``[state the controller saw, action the env applied]``.
     """
-    from dmpc.apps.evaluate import MPCPolicy
-    from dmpc.apps.rollout import rollout as run_envs
-    from dmpc.mpc.runtime import MPCController
-
     t0 = time.perf_counter()
     steps = int(round(seconds / planner.dt))
     controller = MPCController.from_spec(planner.sampler, planner.layout, task.spec.planner, mode="lockstep",
@@ -441,9 +441,6 @@ class _Finetune:
     """One run's objects (model, optimizer, buffer, planner); ``save``/``restore`` use STATE_FILE."""
 
     def __init__(self, cfg: FinetuneConfig) -> None:
-        from dmpc import robots
-        from dmpc.task import load_task, resolve_layout
-
         self.cfg = cfg
         self.out = Path(cfg.out)
         self.device = resolve_device(cfg.device)
@@ -519,8 +516,6 @@ class _Finetune:
             normalizer = Normalizer(torch.zeros(D), torch.ones(D)).to(self.device)
             self.normalizer_fitted = False
             if scheduler_cfg is not None:
-                from dmpc.diffusion.schedulers import scheduler_from_config
-
                 self.scheduler = scheduler_from_config(scheduler_cfg)
             else:
                 self.scheduler = DDPMScheduler(self.task.spec.planner.steps, "cosine")
@@ -534,8 +529,6 @@ class _Finetune:
             self.planning_wrapper = DenoiserWrapper(self.ema, self.wrapper.normalizer)
 
     def _build_planner(self) -> Any:
-        from dmpc.apps.planner import build_planner
-
         loaded = LoadedCheckpoint(wrapper=self.planning_wrapper, layout=self.layout,
                                   scheduler_config=self.scheduler.to_config(), horizon=self.H, dt=self.dt, step=0,
                                   weights="ema" if self.ema is not None else "model", meta={},
@@ -549,7 +542,7 @@ class _Finetune:
         seeds = [_iteration_seed(cfg.seed, it, 1) % (2**31) + i for i in range(cfg.envs)]
         self.planning_wrapper.model.eval()
         view.reset(self.phase_bar, total=int(round(cfg.rollout_seconds / self.dt)), description="rollout")
-        ro = rollout(self.planner, self.task, self.envs, seconds=cfg.rollout_seconds, seeds=seeds,
+        ro = rollout_planner(self.planner, self.task, self.envs, seconds=cfg.rollout_seconds, seeds=seeds,
                      planner_seed=_iteration_seed(cfg.seed, it, 2) % (2**31),
                      on_tick=lambda done, total: view.update(self.phase_bar, completed=done))
         if not self.normalizer_fitted:
@@ -791,7 +784,7 @@ __all__ = [
     "dataset_windows",
     "finetune",
     "reward_weights",
-    "rollout",
+    "rollout_planner",
     "windows_in_range",
     "write_returns",
 ]

@@ -26,8 +26,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from dmpc.apps.evaluate import run_one
+from dmpc.config import check_task_file, hydra_message, split_overrides
 from dmpc.errors import DmpcError
 from dmpc.io.files import atomic_write_text, disk_errors, ensure_dir
+from dmpc.task import load_task
 
 SUMMARY_KEYS = ("stability", "velocity_error", "energy_per_meter", "mean_power", "violation_planned_max",
                 "violation_executed_max", "plan_latency_ms_p50", "plan_latency_ms_p99", "control_rate_hz_planner")
@@ -39,8 +42,6 @@ def sweep_combinations(overrides: list[str]) -> tuple[list[list[str]], list[str]
     (job ``i`` gets combination ``i``), and the keys that are swept."""
     from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
     from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    from dmpc.config import hydra_message
 
     try:
         parsed = OverridesParser.create().parse_overrides(overrides)
@@ -84,9 +85,6 @@ def default_sweep_dir(name: str, overrides: list[str]) -> Path:
 def plan_sweep(task_file: str | Path, overrides: list[str], sweep_dir: Path | None,
                allow_env: bool = False) -> dict[str, Any]:
     """Compose and validate every combination; write ``sweep.json`` into the sweep folder; the plan."""
-    from dmpc.config import check_task_file, split_overrides
-    from dmpc.task import load_task
-
     task_overrides, hydra_overrides = split_overrides(overrides)
     combos, swept = sweep_combinations(task_overrides)
     tasks = [load_task(task_file, combo, allow_env=allow_env) for combo in combos]  # fail before any job
@@ -127,9 +125,6 @@ def launch(sweep_dir: Path, n_jobs: int, hydra_overrides: list[str]) -> None:
 
 def hydra_job(cfg: Any) -> float | None:
     """One sweep job (runs in the launcher's process): its combination -> load_task -> run, unless done."""
-    from dmpc.apps.evaluate import run_one
-    from dmpc.task import load_task
-
     sweep_dir = Path(str(cfg._dmpc_sweep))
     index = int(cfg._dmpc_job)
     plan = json.loads((sweep_dir / PLAN_FILE).read_text())

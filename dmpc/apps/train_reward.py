@@ -352,8 +352,6 @@ def train_reward_model(cfg: RewardModelConfig) -> Path:
 
     Prints the held-out MAE / RMSE / R^2 when ``cfg.progress``.
     """
-    from dmpc.io.dataset import Dataset
-
     if not isinstance(cfg, RewardModelConfig):
         raise DmpcError("train_reward_model: cfg must be a RewardModelConfig")
     t0 = time.perf_counter()

@@ -67,6 +67,7 @@ import contextlib
 import datetime as _dt
 import json
 import os
+import shutil
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -397,8 +398,6 @@ class DatasetWriter:
     def _check_space(self, nbytes: int) -> None:
         """Refuse to write an episode the disk cannot hold (HDF5 may crash the process on a full disk;
         this keeps the file as it is and names the problem instead)."""
-        import shutil
-
         try:
             free = shutil.disk_usage(self.path.parent).free
         except OSError:

@@ -87,7 +87,7 @@ Mode = Literal["lockstep", "realtime"]
 MODES: tuple[str, ...] = ("lockstep", "realtime")
 
 
-class Planner(Protocol):
+class Sampler(Protocol):
     """What the controller needs from a sampler (``dmpc.sampler.DiffusionSampler`` satisfies it)."""
 
     def plan(self, s0: torch.Tensor, warm_start: torch.Tensor | None = None, skip_steps: int = 0,
@@ -188,7 +188,7 @@ class MPCController:
 
     def __init__(
         self,
-        sampler: Planner,
+        sampler: Sampler,
         layout: Layout,
         horizon: int,
         replan_margin: int = 3,
@@ -261,7 +261,7 @@ class MPCController:
         self._reset_state()
 
     @classmethod
-    def from_spec(cls, sampler: Planner, layout: Layout, spec: Any, *, mode: Mode = "lockstep", seed: int = 0,
+    def from_spec(cls, sampler: Sampler, layout: Layout, spec: Any, *, mode: Mode = "lockstep", seed: int = 0,
                   command_field: str | None = "command", command_tol: float = 0.0) -> MPCController:
         """Build from a :class:`dmpc.spec.PlannerSpec` (horizon, replan_margin, cache_skip, cache_refresh,
         refresh_every). A layout without the ``command_field`` plans without command tracking."""

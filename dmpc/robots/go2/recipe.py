@@ -16,6 +16,8 @@ import pydantic
 from dmpc.errors import DmpcError
 from dmpc.io.files import to_jsonable
 from dmpc.layout import Layout
+from dmpc.robots.go2 import constants as C
+from dmpc.robots.go2 import demonstrator as D
 from dmpc.robots.recipes import DemoEpisode, merge, spec_rng
 from dmpc.settings import Settings
 
@@ -110,9 +112,7 @@ class Go2Recipe:
         self._env_cache = None
 
     def layout(self) -> Layout:
-        from dmpc.robots.go2.constants import layout
-
-        return layout()
+        return C.layout()
 
     def _config_class(self) -> Any:
         from dmpc.robots.go2.env import Go2Config
@@ -128,8 +128,6 @@ class Go2Recipe:
         return to_jsonable(cfg.model_dump(mode="json"))
 
     def validate(self, opts: Any) -> None:
-        from dmpc.robots.go2 import demonstrator as D
-
         self.env_config(opts)  # DmpcError naming the bad env key
         limits = dict(zip(("vx", "vy", "yaw"), D.COMMAND_LIMITS.tolist(), strict=True))
         for key, lim in limits.items():
@@ -200,8 +198,6 @@ class Go2Recipe:
         return self._env_cache[1]
 
     def episode(self, opts: Any, spec: dict[str, Any]) -> DemoEpisode:
-        from dmpc.robots.go2.demonstrator import Demonstrator
-
         config = self.env_config(opts)
         cmd = spec["command"]
         over: dict[str, Any] = {"randomization": {"enabled": bool(spec["randomize"])}}
@@ -214,7 +210,7 @@ class Go2Recipe:
             over["push"] = spec["push"]
         config = merge(config, over)
         env = self._env(config)
-        demo = Demonstrator(env.config)
+        demo = D.Demonstrator(env.config)
         demo_params = demo.reset(spec["demo_seed"], **spec["demo"])
         domain: dict[str, Any] = {}
 
