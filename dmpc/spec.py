@@ -80,6 +80,10 @@ class ConstraintSpec(_Strict):
 class RunSpec(_Strict):
     """Closed-loop evaluation settings used by `dmpc run`."""
 
+    clock: Literal["lockstep", "realtime"] = Field(
+        "lockstep", description="lockstep: each plan is computed at once and used D ticks later (deterministic, "
+                                "for evaluation); realtime: the simulator runs at wall-clock speed, the planner "
+                                "in its own thread, late plans are counted as deadline misses")
     episodes: int = Field(1, ge=1)
     seconds: float = Field(20.0, gt=0)
     num_envs: int = Field(1, ge=1, description="parallel envs planned in one batch")

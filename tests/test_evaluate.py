@@ -87,3 +87,42 @@ def test_contributions_by_hand() -> None:
     assert c["a"]["planned_share"] == pytest.approx(0.4) and c["b"]["planned_share"] == pytest.approx(0.6)
     assert c["a"]["executed_share"] == 1.0 and "executed" not in c["b"]
     assert np.isclose(c["a"]["executed_weighted"], -1.0)
+
+
+class SlowPlanner(DynamicsPlanner):
+    """Takes ``delay`` seconds per plan after the first (a planner slower than its deadline)."""
+
+    def __init__(self, delay: float) -> None:
+        super().__init__((0.2, 0.0))
+        self.delay, self.calls = delay, 0
+
+    def plan(self, *args: Any, **kwargs: Any) -> _Result:
+        import time
+
+        self.calls += 1
+        if self.calls > 1:
+            time.sleep(self.delay)
+        return super().plan(*args, **kwargs)
+
+
+def test_the_realtime_clock_never_waits_on_a_slow_planner(tmp_path: Path) -> None:
+    """Plans take 1.5 s against a 0.3 s budget (D dt): deadlines are missed and the buffer runs out (stale
+    ticks), yet the control loop keeps its 0.1 s period (a loop that waited would need >= 5 s for the
+    20 ticks and two late plans); the misses are counted in the summary."""
+    import time
+
+    task_file = tmp_path / "rt.yaml"
+    task_file.write_text("defaults: [base, _self_]\nname: rt\nrobot: point_mass\n"
+                         "rewards:\n  home: {term: field_target_l2, params: {field: pos, target: 0.0}}\n"
+                         "planner: {cache_skip: 0}\nenv: {max_steps: 1000}\n"
+                         "run: {clock: realtime, episodes: 1, seconds: 2.0, live: false}\n")
+    task = load_task(task_file)
+    layout = point_mass_layout()
+    p = Planner(sampler=SlowPlanner(1.5), objective=task.build_objective(layout, 12, 0.1),  # type: ignore[arg-type]
+                layout=layout, horizon=11, dt=0.1, device=torch.device("cpu"))
+    t0 = time.perf_counter()
+    summary = run_episodes(task, p, tmp_path / "out", env_factory=lambda cfg: robots.make("point_mass", cfg))
+    wall = time.perf_counter() - t0
+    assert summary.clock == "realtime" and summary.deadline_misses >= 1 and summary.stale_ticks >= 1
+    assert 1.9 < wall < 4.0
+    assert (tmp_path / "out" / "latency.png").stat().st_size > 0

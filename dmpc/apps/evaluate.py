@@ -36,7 +36,7 @@ from dmpc import robots
 from dmpc.apps.planner import Planner, build_planner, load_task_checkpoint
 from dmpc.apps.rollout import rollout
 from dmpc.errors import DmpcError
-from dmpc.io.files import atomic_write_text, disk_errors, ensure_dir
+from dmpc.io.files import atomic_write_bytes, atomic_write_text, disk_errors, ensure_dir
 from dmpc.layout import Trajectory
 from dmpc.mpc.runtime import MPCController
 from dmpc.task import Task
@@ -67,6 +67,7 @@ class EpisodeSummary:
     plans: int
     cold_plans: int
     deadline_misses: int
+    stale_ticks: int  # ticks that played past the end of the active plan (a late plan in realtime)
     nonfinite_plans: int  # every failed plan (NaN/inf, or a term that raised); control went on
     failures: dict[str, int] = field(default_factory=dict)  # by kind, and by kind:where (term)
     first_failure: str | None = None
@@ -77,6 +78,8 @@ class EpisodeSummary:
     joint_means: dict[str, float] = field(default_factory=dict)
     overrides: list[str] = field(default_factory=list)
     video: str | None = None  # the clip of the first episode, when one was rendered
+    clock: str = "lockstep"
+    loop_overruns: int = 0  # realtime: ticks whose env step + act alone took longer than dt
 
     def measure(self, name: str) -> float | None:
         """A robot measure by name (None when the robot does not measure it)."""
@@ -194,6 +197,29 @@ class _Scores:
             self.viol_executed.append(float(self.objective.constraints.violation(kept).max()))
 
 
+class _Pacer:
+    """The realtime clock: tick t ends at start + (t + 1) dt of wall time; the loop sleeps the rest.
+
+    A tick whose own work overran its slot is counted (``overruns``) and the clock restarts from now,
+    so one slow tick does not make the next ones run back to back.
+    """
+
+    def __init__(self, dt: float) -> None:
+        self.dt = float(dt)
+        self.start = time.perf_counter()
+        self.base = 0
+        self.overruns = 0
+
+    def wait(self, tick: int) -> None:
+        deadline = self.start + (tick + 1 - self.base) * self.dt
+        now = time.perf_counter()
+        if now > deadline:
+            self.overruns += 1
+            self.start, self.base = now, tick + 1
+            return
+        time.sleep(deadline - now)
+
+
 class _Consistency:
     """How closely the robot followed its plans: per state field, the RMS between the planned state of the
     tick a plan row belongs to and the state actually observed at that tick (alive envs, while the
@@ -300,6 +326,7 @@ class _Run:
         self.stats: list[dict[str, Any]] = []
         self.steps = int(round(task.spec.run.seconds / planner.dt))
         self.consistency = _Consistency(layout)
+        self.overruns = 0  # realtime clock: ticks whose own work (env step + act) took longer than dt
 
     def batch(self, first: int, envs: list[Any], csv_rows: list[list[Any]],
               on_tick: Callable[[dict[str, Any]], None] | None,
@@ -308,8 +335,9 @@ class _Run:
         spec, planner, dt = self.task.spec, self.planner, self.planner.dt
         n = len(envs)
         alive = [True] * n
-        controller = MPCController.from_spec(planner.sampler, planner.layout, spec.planner, mode="lockstep",
+        controller = MPCController.from_spec(planner.sampler, planner.layout, spec.planner, mode=spec.run.clock,
                                              seed=spec.seed + first)
+        pace = _Pacer(dt) if spec.run.clock == "realtime" else None
 
         def step_hook(i: int, step: int, info: dict[str, Any], terminated: bool, truncated: bool) -> None:
             if on_step is not None:
@@ -322,6 +350,8 @@ class _Run:
             alive[i] = alive[i] and not (terminated or truncated)
 
         def tick_hook(step: int) -> None:
+            if pace is not None:
+                pace.wait(step)
             if on_tick is not None:
                 on_tick({"episode": first, "step": step, "steps": self.steps, "alive": sum(alive),
                          "stats": controller.stats(),
@@ -344,6 +374,8 @@ class _Run:
             self.loop_time += time.perf_counter() - t0
             self.ticks += out.ticks
             self.stats.append(controller.stats())
+            if pace is not None:
+                self.overruns += pace.overruns
         finally:
             controller.close()
             if base_weights:
@@ -384,6 +416,7 @@ def run_episodes(task: Task, planner: Planner, out_dir: Path, *, env_factory: Ca
     summary = _summarize(state)
     summary.overrides = list(overrides or [])
     atomic_write_text(out_dir / "summary.json", summary.to_json())
+    write_latency_histogram(state.stats, out_dir / "latency.png", planner.dt * task.spec.planner.replan_margin)
     consumed = sum(len(s.get("latency_ms", [])) for s in state.stats)  # plans that finished (ok or failed)
     if consumed and summary.nonfinite_plans >= consumed:
         raise DmpcError(f"every plan failed ({consumed} of {consumed}); the first: {summary.first_failure} "
@@ -419,6 +452,8 @@ def _summarize(run: _Run) -> EpisodeSummary:
         plans=sum(int(s.get("plans", 0)) for s in stats_all),
         cold_plans=sum(int(s.get("cold_plans", 0)) for s in stats_all),
         deadline_misses=sum(int(s.get("deadline_misses", 0)) for s in stats_all),
+        stale_ticks=sum(int(s.get("stale_ticks", 0)) for s in stats_all),
+        clock=spec.run.clock, loop_overruns=run.overruns,
         nonfinite_plans=sum(int(s.get("non_finite_plans", 0)) for s in stats_all),
         failures=_merged_failures(stats_all),
         unscored_windows=scores.unscored_windows,
@@ -426,6 +461,40 @@ def _summarize(run: _Run) -> EpisodeSummary:
         joint_means={name: float(run.q_sum[j] / run.q_count) for j, name in enumerate(run.q_names)}
         if run.q_count else {},
     )
+
+
+def write_latency_histogram(stats_all: list[dict[str, Any]], path: Path, budget_s: float) -> None:
+    """latency.png: cold and warm plan latencies, with the replan margin's time budget D dt marked."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    warm = [x for s in stats_all for x, c in zip(s.get("latency_ms", []), s.get("latency_cold", []), strict=True)
+            if not c]
+    cold = [x for s in stats_all for x, c in zip(s.get("latency_ms", []), s.get("latency_cold", []), strict=True)
+            if c]
+    if not warm and not cold:
+        return
+    fig, ax = plt.subplots(figsize=(5.5, 3.2), dpi=100)
+    top = max(warm + cold)
+    bins = np.linspace(0.0, top * 1.05 + 1e-9, 40)
+    if warm:
+        ax.hist(warm, bins=bins, alpha=0.7, label=f"warm ({len(warm)})")
+    if cold:
+        ax.hist(cold, bins=bins, alpha=0.7, label=f"cold ({len(cold)})")
+    if budget_s > 0:
+        ax.axvline(budget_s * 1e3, color="tab:red", ls="--", label=f"budget D dt = {budget_s * 1e3:.0f} ms")
+    ax.set_xlabel("plan latency (ms)")
+    ax.set_ylabel("plans")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _merged_failures(stats_all: list[dict[str, Any]]) -> dict[str, int]:

@@ -99,11 +99,14 @@ def print_summary(summary: Any, out: Path, robot: str = "go2") -> None:
         table.add_row("  warm-started plans only (ms)",
                       f"{s.plan_latency_warm_ms_p50:.1f} / {s.plan_latency_warm_ms_p99:.1f}")
     table.add_row("control rate sustained at p99 (Hz)", f"{s.control_rate_hz_planner:.1f}")
+    if s.clock == "realtime":
+        table.add_row("realtime: deadline misses / stale ticks / loop overruns",
+                      f"{s.deadline_misses} / {s.stale_ticks} / {s.loop_overruns}")
     table.add_row("plans (cold) / failed", f"{s.plans} ({s.cold_plans}) / {s.nonfinite_plans}")
     if s.failures:
         table.add_row("  failed plans by kind", ", ".join(f"{k} {v}" for k, v in sorted(s.failures.items())))
         table.add_row("  first failure", str(s.first_failure))
-    table.add_row("results", str(out))
+    table.add_row("results", f"{out} (latency histogram: latency.png)")
     if s.video:
         table.add_row("video", s.video)
     console().print(table)

@@ -14,6 +14,7 @@ rewards: {}
 constraints: {}
 env: {}
 run:
+  clock: lockstep
   episodes: 1
   seconds: 20.0
   num_envs: 1
