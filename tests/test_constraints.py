@@ -12,7 +12,7 @@ import torch
 import dmpc.constraints as C
 from dmpc import registry
 from dmpc.constraints.base import ConstraintSet
-from dmpc.errors import DmpcError
+from dmpc.errors import DmpcError, NonFiniteError
 from dmpc.layout import Field, Layout
 from dmpc.registry import BuildContext, all_terms, get
 
@@ -373,3 +373,36 @@ def test_state_field_leaves_the_measured_step_alone() -> None:
     all_steps = registry.get("constraint", "box").bind(
         ctx, {"field": "q", "low": -1.0, "high": 1.0, "steps": [0, 1, 2, 3, 4]}, where="c")
     assert torch.all(all_steps.project(tau)[:, :, :2] == 1.0)
+
+
+# -- non-finite input -----------------------------------------------------------------------------
+NON_FINITE_SETS: dict[str, Callable[[], ConstraintSet]] = {
+    **CONVEX,
+    "box_rate": lambda: build("box", field="q", low=-1.0, high=1.0, rate=0.1),
+    "box_v_one_sided": lambda: build("box", field="v", high=0.25),
+    "intersection_fast": lambda: C.Intersection([build("box", field="q", low=-1.0, high=1.0),
+                                                 build("rate_limit", field="q", delta=0.2)]),
+    "intersection_cvxpy": lambda: C.Intersection([build("box", field="q", low=-1.0, high=1.0),
+                                                  build("rate_limit", field="q", delta=0.2)], method="cvxpy"),
+}
+
+
+@pytest.mark.parametrize("name", list(NON_FINITE_SETS))
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_input_raises_naming_the_constraint(name: str, bad: float) -> None:
+    """NaN/inf in, never NaN out as if valid: a one-line NonFiniteError (a DmpcError) that names the set."""
+    s = NON_FINITE_SETS[name]()
+    s.name = f"constraints.{name}"
+    y = batch(seed=4)
+    y[5, 3, 2] = bad
+    paths = [s.project] + [getattr(s, p) for p in ("project_fast", "project_cvxpy") if hasattr(s, p)]
+    if name == "intersection_cvxpy":
+        paths = [s.project, s.project_cvxpy]
+    for project in paths:
+        with pytest.raises(NonFiniteError) as exc:
+            project(y)
+        msg = str(exc.value)
+        assert msg.startswith(f"constraints.{name}: ") and "NaN/inf" in msg and "\n" not in msg
+        assert "candidate 5, step 3, column 2" in msg
+    assert isinstance(exc.value, DmpcError)
+

@@ -12,6 +12,7 @@ import torch
 import dmpc.constraints as C
 from dmpc.constraints.admm import AdmmSettings, BallRows, BatchedADMM
 from dmpc.constraints.cones import ball_norm, project_ball
+from dmpc.errors import NonFiniteError
 from dmpc.layout import Field, Layout
 from dmpc.registry import BuildContext
 
@@ -135,9 +136,9 @@ def test_non_finite_input_is_refused() -> None:
     s = C.polytope(CTX, field="q", A=[[1.0] * 12], b=[1.0])
     y = torch.zeros(2, 12, 15, dtype=F64)
     y[1, 3, 0] = float("nan")
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(NonFiniteError, match="NaN"):
         s.project(y)
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(NonFiniteError, match="NaN"):
         s.project_cvxpy(y)
 
 

@@ -6,13 +6,16 @@ from abc import ABC, abstractmethod
 
 import torch
 
+from dmpc.errors import NonFiniteError
+
 
 class ConstraintSet(ABC):
     """A closed convex set C of (B, H, D) trajectories with a projection onto it.
 
     ``project`` returns the trajectory nearest in the Euclidean norm (exactly, or to the stated
     tolerance of a fast path); ``violation`` returns (B,), the largest amount by which any
-    inequality or equality of the set is broken (0 inside C).
+    inequality or equality of the set is broken (0 inside C). Every built-in ``project`` refuses a
+    trajectory with a NaN/inf entry (:func:`require_finite`) instead of returning it as if valid.
     """
 
     name: str = "constraint"
@@ -27,3 +30,16 @@ class ConstraintSet(ABC):
 
     def check_feasible(self) -> None:
         """Raise DmpcError when C is empty. Called once when the task loads."""
+
+
+def require_finite(tau: torch.Tensor, name: str) -> None:
+    """Raise :class:`~dmpc.errors.NonFiniteError` naming the constraint when ``tau`` has a NaN/inf entry.
+
+    The sampler turns it into a failed plan. One reduction when the trajectory is finite.
+    """
+    if bool(torch.isfinite(tau).all()):
+        return
+    bad = (~torch.isfinite(tau)).nonzero()
+    b, t, c = (int(i) for i in bad[0][:3]) if bad.shape[1] >= 3 else (int(bad[0][0]), 0, 0)
+    raise NonFiniteError(f"{name}: cannot project a trajectory with NaN/inf entries ({bad.shape[0]} of them, "
+                         f"the first at candidate {b}, step {t}, column {c})")

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from dmpc.constraints.base import require_finite
 from dmpc.constraints.expressible import ExpressibleSet
 from dmpc.constraints.fast_projection import RowBlock, difference_rows
 from dmpc.constraints.selection import Selection, select
@@ -58,6 +59,7 @@ class Box(ExpressibleSet):
     def project(self, tau: torch.Tensor) -> torch.Tensor:
         """Closed form: clamp (Euclidean), or the forward sequential clamp when ``rate`` is set."""
         self.sel.check_tau(tau)
+        require_finite(tau, self.name)
         with torch.no_grad():
             x = self._cols(tau.detach())
             lo = torch.as_tensor(self.low, dtype=x.dtype, device=x.device)

@@ -72,7 +72,7 @@ class NormBall(ExpressibleSet):
         super().__init__(sel, method)
         self.center, self.radius, self.p = center, float(radius), float(p)
 
-    def project_fast(self, tau: torch.Tensor) -> torch.Tensor:
+    def _project_fast(self, tau: torch.Tensor) -> torch.Tensor:
         x = self._cols(tau).to(torch.float64)
         c = _const(self.center, x)
         return self._put(tau, project_ball(x - c, torch.tensor(self.radius, dtype=x.dtype, device=x.device),
@@ -115,7 +115,7 @@ class AffineEq(ExpressibleSet):
         self.A, self.b = A, b
         self.pinv = np.linalg.pinv(A)  # (k, m)
 
-    def project_fast(self, tau: torch.Tensor) -> torch.Tensor:
+    def _project_fast(self, tau: torch.Tensor) -> torch.Tensor:
         x = self._cols(tau).to(torch.float64)
         r = x @ _const(self.A, x).T - _const(self.b, x)
         return self._put(tau, x - r @ _const(self.pinv, x).T)

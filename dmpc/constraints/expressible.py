@@ -6,7 +6,7 @@ p-norm-ball cones) for the batched ADMM of :mod:`dmpc.constraints.fast_projectio
 constraints for the exact path of :mod:`dmpc.constraints.cvx_projection`. That double description
 is what lets :class:`~dmpc.constraints.intersection.Intersection` solve one joint problem for
 several sets on either path. ``method`` picks the path of :meth:`project`; sets with a closed-form
-projection override :meth:`project_fast`.
+projection override :meth:`_project_fast`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Literal
 import torch
 
 from dmpc.constraints.admm import AdmmSettings
-from dmpc.constraints.base import ConstraintSet
+from dmpc.constraints.base import ConstraintSet, require_finite
 from dmpc.constraints.fast_projection import FastProjector, RowBlock
 from dmpc.constraints.selection import Selection
 
@@ -77,19 +77,25 @@ class ExpressibleSet(ConstraintSet):
         return self._cvx
 
     def project(self, tau: torch.Tensor) -> torch.Tensor:
-        self.sel.check_tau(tau)
-        with torch.no_grad():
-            if self.method == "cvxpy":
-                return self.cvxpy_projector().project(tau)
-            return self.project_fast(tau)
+        if self.method == "cvxpy":
+            return self.project_cvxpy(tau)
+        return self.project_fast(tau)
 
     def project_fast(self, tau: torch.Tensor) -> torch.Tensor:
-        """The fast path (batched ADMM unless a subclass has a closed form)."""
+        """The fast path, whatever ``method`` says: a closed form where the set has one, else the fast projector."""
+        self.sel.check_tau(tau)
+        require_finite(tau, self.name)
+        with torch.no_grad():
+            return self._project_fast(tau.detach())
+
+    def _project_fast(self, tau: torch.Tensor) -> torch.Tensor:
+        """The fast path on a checked, finite, detached trajectory (subclasses with a closed form override it)."""
         return self.fast_projector().project(tau)
 
     def project_cvxpy(self, tau: torch.Tensor) -> torch.Tensor:
         """The exact path, whatever ``method`` says (tests and benchmarks compare the two)."""
         self.sel.check_tau(tau)
+        require_finite(tau, self.name)
         with torch.no_grad():
             return self.cvxpy_projector().project(tau)
 

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Literal
 import torch
 
 from dmpc.constraints.admm import AdmmSettings
-from dmpc.constraints.base import ConstraintSet
+from dmpc.constraints.base import ConstraintSet, require_finite
 from dmpc.constraints.expressible import ExpressibleSet
 from dmpc.constraints.fast_projection import FastProjector
 from dmpc.errors import DmpcError
@@ -136,3 +136,4 @@ class Intersection(ConstraintSet):
     def _check(self, tau: torch.Tensor) -> None:
         if self.members:
             self.members[0].sel.check_tau(tau)
+        require_finite(tau, self.name)
