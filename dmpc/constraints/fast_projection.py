@@ -9,8 +9,17 @@ a box's rate limit and a ``rate_limit`` on the same joint) into one row with the
 and splits the trajectory entries into connected components
 (entries that share no row are independent problems). Components with the same local matrix and cone
 structure (e.g. the same polytope at every step, or the same rate limit on every joint) are stacked
-into one :class:`~dmpc.constraints.admm.BatchedADMM` whose batch is candidates x components; only
-the bounds, centers and radii differ between them. Entries that no row touches are left as they are.
+into one problem whose batch is candidates x components; only the bounds, centers and radii differ
+between them. Each stack is solved by the cheapest exact method its structure allows:
+
+* one entry (bounds on a single value, e.g. boxes): a clamp to the intersected interval;
+* a chain (rows that bound x_t - x_{t-1} of consecutive entries, plus bounds on single entries: a
+  rate limit, a box with a rate, or both on the same element): the dynamic programme of
+  :mod:`dmpc.constraints.chain`, exact in n steps;
+* anything else (polytopes, balls, sets coupled across elements): a
+  :class:`~dmpc.constraints.admm.BatchedADMM` with polishing.
+
+Entries that no row touches are left as they are.
 """
 
 from __future__ import annotations
@@ -25,6 +34,8 @@ import torch
 from scipy.sparse.csgraph import connected_components
 
 from dmpc.constraints.admm import AdmmSettings, BallRows, BatchedADMM
+from dmpc.constraints.chain import ChainEngine
+from dmpc.errors import DmpcError
 
 
 @dataclass(frozen=True)
@@ -78,26 +89,73 @@ def difference_rows(cols: Sequence[int], steps: Sequence[int]) -> tuple[np.ndarr
 
 @dataclass
 class _Group:
-    """Components that share one local problem: their entries (C, n) and per-row data (C, m)."""
+    """Components that share one local problem: their entries (C, n) and per-row bounds (C, m).
 
-    engine: BatchedADMM
+    ``solve`` maps the components' points (B, C, n) to their projections.
+    """
+
     entries: np.ndarray  # (C, n) flat indices step * D + col
     lo: np.ndarray
     hi: np.ndarray
-    center: np.ndarray | None
-    radius: np.ndarray | None
-    _dev: dict[str, tuple[torch.Tensor, ...]] | None = None
 
-    def tensors(self, device: torch.device) -> tuple[torch.Tensor, ...]:
-        if self._dev is None:
-            self._dev = {}
-        key = str(device)
-        if key not in self._dev:
-            def t(a: np.ndarray | None) -> torch.Tensor:
-                return torch.as_tensor(a if a is not None else np.zeros((0, 0)), dtype=torch.float64, device=device)
-            self._dev[key] = (torch.as_tensor(self.entries, dtype=torch.long, device=device),
-                              t(self.lo), t(self.hi), t(self.center), t(self.radius))
-        return self._dev[key]
+    def __post_init__(self) -> None:
+        self._cache: dict[tuple[str, str], torch.Tensor] = {}
+
+    def tensor(self, name: str, device: torch.device) -> torch.Tensor:
+        """The array attribute ``name`` on ``device`` (entries as long, the rest float64), cached."""
+        key = (name, str(device))
+        if key not in self._cache:
+            a = getattr(self, name)
+            dtype = torch.long if name == "entries" else torch.float64
+            self._cache[key] = torch.as_tensor(a if a is not None else np.zeros((0, 0)), dtype=dtype, device=device)
+        return self._cache[key]
+
+    def solve(self, y: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+
+@dataclass
+class _ClampGroup(_Group):
+    """One entry per component: the rows bound it to the interval [lower, upper] (C, 1)."""
+
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+
+    def solve(self, y: torch.Tensor) -> torch.Tensor:
+        return torch.minimum(torch.maximum(y, self.tensor("lower", y.device)), self.tensor("upper", y.device))
+
+
+@dataclass
+class _ChainGroup(_Group):
+    """Each component is a chain (see :mod:`dmpc.constraints.chain`)."""
+
+    engine: ChainEngine | None = None
+
+    def solve(self, y: torch.Tensor) -> torch.Tensor:
+        assert self.engine is not None
+        return self.engine.solve(y)
+
+
+@dataclass
+class _AdmmGroup(_Group):
+    """Anything else: one batched ADMM over candidates x components."""
+
+    engine: BatchedADMM | None = None
+    center: np.ndarray | None = None
+    radius: np.ndarray | None = None
+
+    def solve(self, y: torch.Tensor) -> torch.Tensor:
+        assert self.engine is not None
+        B, C, n = y.shape
+        m = self.lo.shape[1]
+
+        def rows(name: str) -> torch.Tensor | None:
+            if getattr(self, name) is None:
+                return None
+            return self.tensor(name, y.device).expand(B, C, m).reshape(B * C, m)
+
+        x = self.engine.solve(y.reshape(B * C, n), rows("lo"), rows("hi"), rows("center"), rows("radius"))
+        return x.reshape(B, C, n)
 
 
 class FastProjector:
@@ -194,35 +252,81 @@ class FastProjector:
             balls = _ball_rows(g_local, p_a[r0])
             R = np.stack([r for r, _ in members])
             Vs = np.stack([v for _, v in members])
-            has_balls = bool(balls)
-            engine = BatchedADMM(first_local, eq, balls, self.settings)
-            self.groups.append(_Group(
-                engine=engine, entries=uniq[Vs], lo=lo_a[R], hi=hi_a[R],
-                center=ctr_a[R] if has_balls else None, radius=rad_a[R] if has_balls else None))
+            entries, lo_g, hi_g = uniq[Vs], lo_a[R], hi_a[R]
+            if balls:
+                self.groups.append(_AdmmGroup(entries, lo_g, hi_g, BatchedADMM(first_local, eq, balls, self.settings),
+                                              center=ctr_a[R], radius=rad_a[R]))
+            elif first_local.shape[1] == 1:
+                low, high = _interval_of_rows(first_local[:, 0], lo_g, hi_g)
+                if (low > high).any():
+                    raise DmpcError("the constraint set is empty (the bounds on one entry contradict each other)")
+                self.groups.append(_ClampGroup(entries, lo_g, hi_g, lower=low, upper=high))
+            elif (chain := _chain_bounds(first_local, lo_g, hi_g)) is not None:
+                engine = ChainEngine(*chain)
+                if engine.empty:
+                    raise DmpcError("the constraint set is empty (no sequence meets the step and entry bounds)")
+                self.groups.append(_ChainGroup(entries, lo_g, hi_g, engine=engine))
+            else:
+                self.groups.append(_AdmmGroup(entries, lo_g, hi_g, BatchedADMM(first_local, eq, (), self.settings)))
 
     # -- projection -----------------------------------------------------------------------------
     def project(self, tau: torch.Tensor) -> torch.Tensor:
-        """(B, H, D) -> (B, H, D) in tau's dtype and device (computed in float64)."""
+        """(B, H, D) -> (B, H, D) in tau's dtype and device (computed in float64). The input must be finite."""
         B = tau.shape[0]
-        flat = tau.detach().reshape(B, self.horizon * self.dim).to(torch.float64)
-        if self.groups and not bool(torch.isfinite(flat).all()):
-            raise ValueError("cannot project a trajectory with NaN/inf entries")
-        out = flat.clone()
+        flat = tau.detach().reshape(B, self.horizon * self.dim)
+        out = flat.to(torch.float64, copy=True)
         for g in self.groups:
-            entries, lo, hi, center, radius = g.tensors(tau.device)
-            C, n = entries.shape
-            y = flat[:, entries].reshape(B * C, n)
-            m = lo.shape[1]
-            x = g.engine.solve(
-                y, lo.expand(B, C, m).reshape(B * C, m), hi.expand(B, C, m).reshape(B * C, m),
-                center.expand(B, C, m).reshape(B * C, m) if g.center is not None else None,
-                radius.expand(B, C, m).reshape(B * C, m) if g.radius is not None else None)
-            out[:, entries] = x.reshape(B, C, n)
+            idx = g.tensor("entries", tau.device)
+            out[:, idx] = g.solve(out[:, idx])
         return out.reshape(tau.shape).to(tau.dtype)
 
     @property
     def engines(self) -> list[BatchedADMM]:
-        return [g.engine for g in self.groups]
+        """The ADMM engines (their ``info`` says what the last solve did)."""
+        return [g.engine for g in self.groups if isinstance(g, _AdmmGroup) and g.engine is not None]
+
+
+def _interval_of_rows(a: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``lo <= a_r x <= hi`` on one entry x, as one interval per component: (C, 1) lower and upper."""
+    pos = a > 0
+    lower = np.where(pos, lo / np.where(a == 0, 1.0, a), hi / np.where(a == 0, 1.0, a)).max(-1, keepdims=True)
+    upper = np.where(pos, hi / np.where(a == 0, 1.0, a), lo / np.where(a == 0, 1.0, a)).min(-1, keepdims=True)
+    return lower, upper
+
+
+def _chain_bounds(local: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    """(lower, upper, low, high) of a chain when every row of ``local`` (m x n) is a step or an entry bound.
+
+    A chain: each row has one nonzero (a bound on one entry) or two opposite ones on consecutive
+    entries ``c (x_{i+1} - x_i)``, and every consecutive pair has exactly one such row (parallel rows
+    were merged). Returns None for any other structure. ``lo``/``hi`` are the rows' bounds (C, m).
+    """
+    m, n = local.shape
+    nz = local != 0
+    count = nz.sum(1)
+    if n < 2 or (count == 0).any() or (count > 2).any():
+        return None
+    C = lo.shape[0]
+    lower, upper = np.full((C, n - 1), -np.inf), np.full((C, n - 1), np.inf)
+    low, high = np.full((C, n), -np.inf), np.full((C, n), np.inf)
+    seen = np.zeros(n - 1, bool)
+    for r in range(m):
+        cols = np.flatnonzero(nz[r])
+        if cols.size == 1:
+            j, a = cols[0], local[r, cols[0]]
+            l_r, h_r = (lo[:, r] / a, hi[:, r] / a) if a > 0 else (hi[:, r] / a, lo[:, r] / a)
+            low[:, j], high[:, j] = np.maximum(low[:, j], l_r), np.minimum(high[:, j], h_r)
+            continue
+        i, k = cols
+        c = local[r, k]
+        if k != i + 1 or local[r, i] != -c or seen[i]:
+            return None
+        seen[i] = True
+        l_r, h_r = (lo[:, r] / c, hi[:, r] / c) if c > 0 else (hi[:, r] / c, lo[:, r] / c)
+        lower[:, i], upper[:, i] = l_r, h_r
+    if not seen.all():
+        return None
+    return lower, upper, low, high
 
 
 def _merge_parallel_rows(A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray,

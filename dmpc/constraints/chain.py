@@ -1,0 +1,184 @@
+"""Exact Euclidean projection onto a chain: bounded steps between consecutive entries, optionally bounds.
+
+For a batch of sequences ``y`` (..., n) it returns the nearest ``x`` (in the Euclidean norm) with
+
+    lower_t <= x_t - x_{t-1} <= upper_t      for t = 1 .. n-1
+    low_t   <= x_t           <= high_t       for t = 0 .. n-1   (optional)
+
+where any bound may be infinite. A ``rate_limit`` asks exactly this of each selected element across
+time, and a ``box`` with ``rate`` (or a box and a rate limit on the same element) asks both.
+
+Method: dynamic programming over t, exact (to round-off) after n steps, with no iteration and no
+tolerance. The cost-to-come ``f_t(x)``, the least ``1/2 sum_{s <= t} (x_s - y_s)^2`` over x_0..x_{t-1}
+with x_t = x, is convex and piecewise quadratic; its derivative ``g_t`` is nondecreasing and piecewise
+linear (with upward jumps where a bound cuts it off). ``g_t`` is stored as breakpoints (position,
+value) in no particular order: because g_t is monotone, the largest negative value and the smallest
+nonnegative one are the two breakpoints around its zero. One step:
+
+1. ``x*_t``: the zero of g_t (linear interpolation between those two), clamped to the domain of f_t,
+   which the bounds make an interval ``[dlo_t, dhi_t]`` computed once per set;
+2. ``f_{t+1}(x) = 1/2 (x - y_{t+1})^2 + min {f_t(x') : lower_{t+1} <= x - x' <= upper_{t+1}}``: the
+   inner minimum moves the part of g_t left of x*_t right by ``lower``, the part right of it by
+   ``upper``, and is flat (zero) in between, so breakpoints shift by lower or upper and two new ones
+   (four when clamped: the jump on each side) mark the flat piece; then the quadratic adds
+   ``x - y_{t+1}`` to every value.
+
+Backward: ``x_{n-1} = x*_{n-1}`` and ``x_{t-1} = clamp(x*_{t-1}, x_t - upper_t, x_t - lower_t)``.
+Every step is a fixed handful of batched tensor operations over all sequences at once (no loop over
+the batch); the sequential recursion over the n steps is the algorithm. It costs O(n^2) per sequence
+(the breakpoint list grows by 2 or 4 per step), works on any device and computes in float64.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def chain_domain(lower: np.ndarray, upper: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The domain ``[dlo_t, dhi_t]`` of each step's cost-to-come: the values x_t that some x_0..x_{t-1} allow.
+
+    Arrays are (..., n-1) for the step bounds and (..., n) for the entry bounds; returns (dlo, dhi), (..., n).
+    An empty interval anywhere means the chain set is empty.
+    """
+    n = low.shape[-1]
+    dlo = np.empty(np.broadcast_shapes(low.shape, lower.shape[:-1] + (n,)))
+    dhi = np.empty_like(dlo)
+    dlo[..., 0], dhi[..., 0] = low[..., 0], high[..., 0]
+    for t in range(1, n):  # build time, not per projection
+        dlo[..., t] = np.maximum(low[..., t], dlo[..., t - 1] + lower[..., t - 1])
+        dhi[..., t] = np.minimum(high[..., t], dhi[..., t - 1] + upper[..., t - 1])
+    return dlo, dhi
+
+
+def project_chain(y: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+                  dlo: torch.Tensor | None = None, dhi: torch.Tensor | None = None,
+                  bound_scale: torch.Tensor | None = None) -> torch.Tensor:
+    """(..., n) float64 -> (..., n): the exact projection onto the chain set (see the module docstring).
+
+    ``lower``/``upper`` broadcast to (..., n-1). With entry bounds, pass their :func:`chain_domain`
+    ``dlo``/``dhi`` (broadcast to (..., n)) and ``bound_scale`` (broadcast to (..., 1)), the largest
+    finite ``|low|``, ``|high|``; without, leave all three None.
+    """
+    n = y.shape[-1]
+    box = dlo is not None
+    if n == 1:
+        return torch.clamp(y, dlo, dhi) if box else y.clone()
+    assert not box or (dhi is not None and bound_scale is not None)
+    inf = torch.inf
+    # infinite step bounds: the projection lies in [-K, K] (clamping to it keeps every constraint and
+    # moves no entry away from y), so a bound beyond +-(2K + 1) never binds and can stand in for inf
+    K = y.abs().amax(-1, keepdim=True)
+    if box:
+        K = torch.maximum(K, bound_scale)
+    R = 2.0 * K + 1.0
+    lo = torch.maximum(lower, -R)
+    up = torch.minimum(upper, R)
+    W = 2.0 * (K + (lo.abs() + up.abs()).sum(-1, keepdim=True) + 1.0)  # beyond every zero of every g_t
+    shape = y.shape[:-1]
+    per_step = 4 if box else 2
+    P = 2 + per_step * (n - 1)
+    b = y.new_full(shape + (P,), inf)  # unused slots: position and value +inf (never a neighbour)
+    v = y.new_full(shape + (P,), inf)
+    b[..., 0:1] = -W  # two sentinels keep the zero bracketed
+    b[..., 1:2] = W
+    v[..., 0:2] = b[..., 0:2] - y[..., 0:1]  # g_0(x) = x - y_0
+    # where each step's new breakpoints go, relative to x*: (..., n-1, 2 or 4)
+    offsets = torch.stack([lo, lo, up, up] if box else [lo, up], -1)
+    xs: list[torch.Tensor] = []
+    for t in range(n):
+        # 1. the zero of g_t between its two neighbours in value order, clamped to the domain
+        neg = v < 0
+        vl, il = torch.where(neg, v, -inf).max(-1, keepdim=True)
+        vr, ir = torch.where(neg, inf, v).min(-1, keepdim=True)
+        bl, br = b.gather(-1, il), b.gather(-1, ir)
+        z = bl + vl * (bl - br) / (vr - vl)
+        if box:
+            x = torch.clamp(z, dlo[..., t:t + 1], dhi[..., t:t + 1])
+            g = _value_at_clamp(b, v, x, z)
+        else:
+            x = z
+        xs.append(x)
+        if t == n - 1:
+            break
+        # 2. the inner minimum: shift each side, mark the flat piece, add the next quadratic
+        lo_t, up_t = lo[..., t:t + 1], up[..., t:t + 1]
+        if box:
+            right = torch.where(v > 0, b >= x, b > x)
+            v = torch.where(right, v.clamp_min(0.0), v.clamp_max(0.0))  # no-op unless clamped: cut at the domain
+        else:
+            right = ~neg
+        b.add_(torch.where(right, up_t, lo_t))
+        k = 2 + per_step * t
+        b[..., k:k + per_step] = x + offsets[..., t, :]
+        v[..., k:k + per_step] = 0.0
+        if box:
+            v[..., k:k + 1] = g.clamp_max(0.0)  # left of the flat piece: g_t at its lower-clamped end
+            v[..., k + 3:k + 4] = g.clamp_min(0.0)  # right of it: g_t at its upper-clamped end
+        v.add_(b).sub_(y[..., t + 1:t + 2])
+    # backward: each earlier entry is its own minimiser, clamped to what the later entry allows
+    out = torch.cat(xs, -1)
+    for t in range(n - 1, 0, -1):
+        nxt = out[..., t:t + 1]
+        out[..., t - 1:t] = torch.clamp(out[..., t - 1:t], nxt - up[..., t - 1:t], nxt - lo[..., t - 1:t])
+    # a sequence that already meets every bound is its own projection: return it bit for bit
+    d = y[..., 1:] - y[..., :-1]
+    inside = ((d >= lower) & (d <= upper)).all(-1, keepdim=True)
+    if box:
+        inside &= ((y >= dlo) & (y <= dhi)).all(-1, keepdim=True)
+    return torch.where(inside, y, out)
+
+
+def _value_at_clamp(b: torch.Tensor, v: torch.Tensor, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """g at the clamped minimiser x (0 where x is the zero z): its left limit when x < z, right limit when x > z.
+
+    Breakpoints at the same position as x belong to the left (x > z) or right (x < z) side, so the
+    interpolation picks the limit from the side the clamp came from.
+    """
+    left = torch.where(x > z, b <= x, b < x)
+    vl, il = torch.where(left, v, -torch.inf).max(-1, keepdim=True)
+    vr, ir = torch.where(left, torch.inf, v).min(-1, keepdim=True)
+    bl, br = b.gather(-1, il), b.gather(-1, ir)
+    g = vl + (vr - vl) * (x - bl) / (br - bl)
+    return torch.where(x == z, torch.zeros_like(g), g)
+
+
+class ChainEngine:
+    """The chain projection for C chains that share their length n, each with its own bounds.
+
+    ``lower``/``upper`` are (C, n-1) step bounds, ``low``/``high`` (C, n) entry bounds or None. The
+    domain and the bound scale are computed once; :meth:`solve` projects (B, C, n) points.
+    """
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, low: np.ndarray | None = None,
+                 high: np.ndarray | None = None) -> None:
+        self.lower = np.asarray(lower, dtype=np.float64)
+        self.upper = np.asarray(upper, dtype=np.float64)
+        self.n = self.lower.shape[-1] + 1
+        self.box = low is not None and bool(np.isfinite(low).any() or np.isfinite(high).any())
+        self._dev: dict[str, tuple[torch.Tensor, ...]] = {}
+        if self.box:
+            assert low is not None and high is not None
+            self.low = np.asarray(low, dtype=np.float64)
+            self.high = np.asarray(high, dtype=np.float64)
+            self.dlo, self.dhi = chain_domain(self.lower, self.upper, self.low, self.high)
+            finite = np.where(np.isfinite(self.low), np.abs(self.low), 0.0)
+            finite = np.maximum(finite, np.where(np.isfinite(self.high), np.abs(self.high), 0.0))
+            self.scale = finite.max(-1, keepdims=True)
+
+    @property
+    def empty(self) -> bool:
+        """True when some chain admits no sequence at all (its bounds contradict each other)."""
+        return bool(self.box and (self.dlo > self.dhi).any())
+
+    def _tensors(self, device: torch.device) -> tuple[torch.Tensor, ...]:
+        key = str(device)
+        if key not in self._dev:
+            arrays = [self.lower, self.upper] + ([self.dlo, self.dhi, self.scale] if self.box else [])
+            self._dev[key] = tuple(torch.as_tensor(a, dtype=torch.float64, device=device) for a in arrays)
+        return self._dev[key]
+
+    def solve(self, y: torch.Tensor) -> torch.Tensor:
+        """(B, C, n) float64 -> (B, C, n): each chain's exact projection."""
+        t = self._tensors(y.device)
+        return project_chain(y, *t) if self.box else project_chain(y, t[0], t[1])
