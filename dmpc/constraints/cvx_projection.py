@@ -1,36 +1,77 @@
-"""The exact path: one cvxpy problem projects all B candidates at once; plus cvxpy emptiness checks.
+"""The exact path: one cvxpy problem projects the candidates at once; plus cvxpy emptiness checks.
 
-The problem is ``minimize ||D||_F^2 subject to <every member's constraints on Y + D>``, where Y is a
-cvxpy Parameter holding the columns the members read, for all candidates and steps stacked as
-(B * H, k) rows (row ``b * H + t`` is step t of candidate b), and the projection is ``Y + D``.
-Solving for the displacement D rather than the point keeps the objective at the size of the squared
-distance (Clarabel's gap tolerance is relative to it), which measurably tightens the solution. The
-problem is DPP, so it is compiled once per batch size B and cached; each call writes Y and solves
-once with Clarabel (interior point; gap tolerance 1e-14, feasibility 1e-12, at most 50 iterations,
-"almost solved" accepted). Measured against exact solutions, the result is usually within 1e-7 of
-the true projection, and within about 5e-5 in degenerate problems (e.g. a rate-limited chain with
-every limit active, whose cost is nearly flat along one direction: an interior-point gap of g leaves
-an error of about sqrt(g)). Members say what they require through ``cvxpy_constraints``, reading the
-trajectory expression through a :class:`CvxGrid`.
+The problem is ``minimize ||D||_F^2 subject to <every member's constraints on Y + S * D>``, where Y
+is a cvxpy Parameter holding the columns the members read, for the candidates and steps stacked as
+(b * H, k) rows (row ``i * H + t`` is step t of the i-th candidate solved), S (same shape) holds each
+candidate's scale, and the projection is ``Y + S * D``. Candidates share no constraint, so weighting
+each one's squared displacement by ``1 / S^2`` leaves every solution unchanged; the scale is the
+candidate's largest violation, at most 1, so that a candidate barely outside the set (a boundary
+point nudged by the sampler) is solved at the size of its own displacement rather than at the
+solvers' absolute tolerance (an interior-point gap g otherwise leaves an error of about sqrt(g):
+measured 1e-4 for a candidate 2e-11 outside a polytope-and-ball set). The problem is DPP, compiled
+once per batch size and solver and cached. Members say what they require through
+``cvxpy_constraints``, reading the trajectory expression through a :class:`CvxGrid`.
+
+Each call:
+
+1. returns the candidates that already satisfy every member (violation <= :data:`INSIDE_TOL`
+   (1 + max |y|)) as they are: they are their own projection, and a point on the boundary is exactly
+   the degenerate problem interior-point solvers stall on ("InsufficientProgress");
+2. solves the others, padded by repeating one of them to the next power of two (so at most
+   log2(B) + 1 problem sizes are ever compiled), trying in turn :data:`ATTEMPTS`: Clarabel with
+   tight tolerances (gap 1e-14, feasibility 1e-12, 50 iterations), OSQP with polishing (an exact
+   active-set solve; only for problems without second-order cones), Clarabel with its default
+   tolerances and 500 iterations, SCS at 1e-9. The first that reports a solution is taken;
+   ``stats`` counts which attempt solved each call (``stats["inside"]`` the calls with nothing to
+   solve, ``stats["failed"]`` the calls no attempt solved, which raise :class:`DmpcError`).
+
+Measured over outside, boundary and inside points against exact references (closed forms, the
+chain DP of :mod:`dmpc.constraints.chain`, KKT-checked polished solves, a multiplier bisection for
+polytope and ball; ``tests/test_constraints_cvxpy.py`` enforces both): no failure on a feasible set,
+and within :data:`ACCURACY` (relative to 1 + max |y|) of the true projection, typically 1e-7 (the
+worst seen, 1e-6 relative, on a polytope-and-ball set far outside).
 """
 
 from __future__ import annotations
 
 import warnings
+from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import cvxpy as cp
 import numpy as np
 import torch
 
-from dmpc.errors import DmpcError
+from dmpc.errors import DmpcError, NonFiniteError
 
 CLARABEL_OPTS: dict[str, Any] = {"tol_gap_abs": 1e-14, "tol_gap_rel": 1e-14, "tol_feas": 1e-12,
                                  "tol_ktratio": 1e-10, "max_iter": 50}
 SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 EMPTY = (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE)
+ACCURACY = 1e-5  # max |cvxpy - exact| / (1 + max |y|), measured (see the module docstring)
+INSIDE_TOL = 1e-12  # a candidate violating no constraint by more than this (x (1 + max |y|)) is returned as is
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One solver configuration of the fallback chain."""
+
+    label: str
+    solver: str
+    options: dict[str, Any] = field(default_factory=dict)
+    qp_only: bool = False  # skip problems with cones OSQP cannot take
+
+
+Compiled = tuple[cp.Problem, cp.Parameter, cp.Parameter, cp.Variable]  # (problem, Y, S, D)
+ATTEMPTS: tuple[Attempt, ...] = (
+    Attempt("clarabel", cp.CLARABEL, CLARABEL_OPTS),
+    Attempt("osqp", cp.OSQP, {"eps_abs": 1e-10, "eps_rel": 1e-10, "polishing": True, "max_iter": 200_000},
+            qp_only=True),
+    Attempt("clarabel-default", cp.CLARABEL, {"max_iter": 500}),
+    Attempt("scs", cp.SCS, {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200_000}),
+)
 
 
 @dataclass(frozen=True)
@@ -75,49 +116,81 @@ def union_columns(members: Sequence[CvxExpressible]) -> tuple[int, ...]:
 class CvxpyProjector:
     """Exact Euclidean projection onto the intersection of ``members`` (one stacked solve per call)."""
 
-    def __init__(self, members: Sequence[CvxExpressible], horizon: int, label: str) -> None:
+    def __init__(self, members: Sequence[CvxExpressible], horizon: int, label: str,
+                 attempts: Sequence[Attempt] = ATTEMPTS) -> None:
         self.members = list(members)
         self.horizon = horizon
         self.label = label
+        self.attempts = tuple(attempts)
         self.cols = union_columns(self.members)
-        self._problems: dict[int, tuple[cp.Problem, cp.Parameter, cp.Variable]] = {}
+        self._problems: dict[tuple[int, str], Compiled] = {}
         self.last_objective: float = float("nan")  # squared distance moved, summed over the batch
+        self.stats: Counter[str] = Counter()  # which attempt solved each call; "inside", "failed"
 
-    def problem(self, batch: int) -> tuple[cp.Problem, cp.Parameter, cp.Variable]:
-        """(problem, Y, D) for ``batch`` candidates, built and compiled on first use."""
-        if batch not in self._problems:
+    def problem(self, batch: int, solver: str = cp.CLARABEL) -> Compiled:
+        """(problem, Y, S, D) for ``batch`` candidates; one instance per solver keeps each one's compiled cache."""
+        key = (batch, solver)
+        if key not in self._problems:
             grid = CvxGrid(batch, self.horizon, self.cols)
             shape = (batch * self.horizon, len(self.cols))
-            D = cp.Variable(shape)
+            D = cp.Variable(shape)  # the displacement in units of its candidate's scale S
             Y = cp.Parameter(shape)
-            Z = Y + D
+            S = cp.Parameter(shape, nonneg=True)
+            Z = Y + cp.multiply(S, D)
             cons = [c for m in self.members for c in m.cvxpy_constraints(Z, grid)]
             prob = cp.Problem(cp.Minimize(cp.sum_squares(D)), cons)
             assert prob.is_dpp(), "projection problem must be DPP"
-            self._problems[batch] = (prob, Y, D)
-        return self._problems[batch]
+            self._problems[key] = (prob, Y, S, D)
+        return self._problems[key]
 
     def project(self, tau: torch.Tensor) -> torch.Tensor:
         B, H, _ = tau.shape
-        prob, Y, D = self.problem(B)
         cols = list(self.cols)
-        y = tau.detach()[..., cols].to(torch.float64).cpu().numpy().reshape(B * H, len(cols))
-        if not np.isfinite(y).all():
-            raise ValueError(f"{self.label}: cannot project a trajectory with NaN/inf entries")
-        Y.value = y
-        with warnings.catch_warnings():  # "solution may be inaccurate": AlmostSolved at 1e-12 is fine
-            warnings.simplefilter("ignore", UserWarning)
-            try:
-                prob.solve(solver=cp.CLARABEL, **CLARABEL_OPTS)
-            except cp.SolverError as exc:
-                raise DmpcError(f"{self.label}: cvxpy projection failed: {exc}") from None
-        if prob.status not in SOLVED or D.value is None:
-            raise DmpcError(f"{self.label}: cvxpy projection failed (status {prob.status})")
-        self.last_objective = float(prob.value)
-        out = tau.detach().clone()
-        z = torch.as_tensor((y + D.value).reshape(B, H, len(cols)), dtype=tau.dtype, device=tau.device)
-        out[..., cols] = z
+        tau = tau.detach()
+        if not bool(torch.isfinite(tau).all()):
+            raise NonFiniteError(f"{self.label}: cannot project a trajectory with NaN/inf entries")
+        y = tau[..., cols].to(torch.float64).cpu().numpy()  # (B, H, k)
+        out = tau.clone()
+        viol = torch.stack([m.violation(tau) for m in self.members], 0).amax(0)  # type: ignore[attr-defined]
+        todo = np.flatnonzero((viol > INSIDE_TOL * (1.0 + float(np.abs(y).max()))).cpu().numpy())
+        if todo.size == 0:
+            self.stats["inside"] += 1
+            self.last_objective = 0.0
+            return out
+        size = min(B, 1 << int(np.ceil(np.log2(todo.size))))
+        rows = np.concatenate([todo, np.full(size - todo.size, todo[0])])
+        y_solve = y[rows].reshape(size * H, len(cols))
+        scale = np.repeat(np.minimum(viol.cpu().numpy()[rows], 1.0), H * len(cols)).reshape(size * H, len(cols))
+        d = self._solve(size, y_solve, scale).reshape(size, H, len(cols))[:todo.size]
+        self.last_objective = float((d ** 2).sum())
+        z = torch.as_tensor(y[todo] + d, dtype=tau.dtype, device=tau.device)
+        idx = torch.as_tensor(todo, device=tau.device)
+        solved = out[idx]
+        solved[..., cols] = z
+        out[idx] = solved
         return out
+
+    def _solve(self, size: int, y: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        """The displacement of the stacked points ``y``: the first attempt of the chain that reports a solution."""
+        errors = []
+        for att in self.attempts:
+            prob, Y, S, D = self.problem(size, att.solver)
+            if att.qp_only and not prob.is_qp():
+                continue
+            Y.value, S.value = y, scale
+            with warnings.catch_warnings():  # "solution may be inaccurate" is judged by the status below
+                warnings.simplefilter("ignore", UserWarning)
+                try:
+                    prob.solve(solver=att.solver, **att.options)
+                except (cp.SolverError, ValueError, ArithmeticError) as exc:
+                    errors.append(f"{att.label}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+                    continue
+            if prob.status in SOLVED and D.value is not None and np.isfinite(D.value).all():
+                self.stats[att.label] += 1
+                return scale * np.asarray(D.value)
+            errors.append(f"{att.label}: status {prob.status}")
+        self.stats["failed"] += 1
+        raise DmpcError(f"{self.label}: cvxpy projection failed ({'; '.join(errors)})")
 
 
 def check_nonempty(members: Sequence[CvxExpressible], horizon: int, label: str,
