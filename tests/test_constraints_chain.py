@@ -203,6 +203,27 @@ def test_rate_limit_kkt_certificate() -> None:
         check_feasible(x, y, -delta, delta)
 
 
+def test_points_on_the_boundary_are_fixed_points_of_the_programme() -> None:
+    """Projections (many steps exactly at a bound, values exactly zero in the programme) project to themselves.
+
+    Calls the programmes directly: project_chain would return a feasible input unchanged before running them.
+    """
+    from dmpc.constraints.chain import _dp_box, _dp_steps
+
+    rng = np.random.default_rng(9)
+    for kind in ("symmetric", "asymmetric", "unbounded"):
+        for n in (2, 5, 12, 20):
+            lower, upper = random_chain(rng, 64, n, kind)
+            y = 3.0 * rng.normal(size=(64, n))
+            x = solve(y, lower, upper)
+            lo_t, up_t, x_t = torch.as_tensor(lower), torch.as_tensor(upper), torch.as_tensor(x)
+            tol = 1e-12 * (1 + np.abs(y).max())
+            assert float((_dp_steps(x_t, lo_t, up_t) - x_t).abs().max()) <= tol, (kind, n)
+            big = torch.full_like(x_t, 1e6)
+            assert float((_dp_box(x_t, lo_t, up_t, -big, big, torch.ones(64, 1, dtype=F64)) - x_t).abs().max()) <= tol
+            assert float((_dp_steps(x_t + 1e-9, lo_t, up_t) - (x_t + 1e-9)).abs().max()) <= tol  # shift-invariant
+
+
 # -- edge cases -----------------------------------------------------------------------------------
 def test_edge_cases() -> None:
     y = np.array([[0.0, 5.0, -5.0, 1.0]])

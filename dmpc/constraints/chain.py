@@ -59,74 +59,144 @@ def project_chain(y: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
     ``lower``/``upper`` broadcast to (..., n-1). With entry bounds, pass their :func:`chain_domain`
     ``dlo``/``dhi`` (broadcast to (..., n)) and ``bound_scale`` (broadcast to (..., 1)), the largest
     finite ``|low|``, ``|high|``; without, leave all three None.
+
+    With entry bounds, the step bounds alone are projected first: where that projection already
+    meets the entry bounds it is the answer (the set only shrank), and only the other sequences run
+    the programme with bounds, which costs about twice as much per step.
     """
     n = y.shape[-1]
     box = dlo is not None
     if n == 1:
         return torch.clamp(y, dlo, dhi) if box else y.clone()
-    assert not box or (dhi is not None and bound_scale is not None)
-    inf = torch.inf
-    # infinite step bounds: the projection lies in [-K, K] (clamping to it keeps every constraint and
-    # moves no entry away from y), so a bound beyond +-(2K + 1) never binds and can stand in for inf
-    K = y.abs().amax(-1, keepdim=True)
+    x = _dp_steps(y, lower, upper)
     if box:
+        assert dhi is not None and bound_scale is not None
+        off = ((x < dlo) | (x > dhi)).any(-1)
+        if bool(off.any()):
+            shape = torch.broadcast_shapes(y.shape[:-1], lower.shape[:-1], dlo.shape[:-1], bound_scale.shape[:-1])
+
+            def flat(a: torch.Tensor) -> torch.Tensor:
+                return a.expand(shape + a.shape[-1:]).reshape(-1, a.shape[-1])
+
+            rows = off.expand(shape).reshape(-1).nonzero().squeeze(-1)
+            sub = _dp_box(*(flat(a)[rows] for a in (y, lower, upper, dlo, dhi, bound_scale)))
+            x = flat(x).index_copy(0, rows, sub).reshape(shape + (n,))
+    # a sequence that already meets every bound is its own projection: return it bit for bit
+    d = y[..., 1:] - y[..., :-1]
+    inside = ((d >= lower) & (d <= upper)).all(-1, keepdim=True)
+    if box:
+        inside &= ((y >= dlo) & (y <= dhi)).all(-1, keepdim=True)
+    return torch.where(inside, y, x)
+
+
+def _finite_bounds(y: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+                   bound_scale: torch.Tensor | None) -> tuple[torch.Tensor, ...]:
+    """(lo, up, W): finite step bounds and the sentinels' distance, for (..., n) points y.
+
+    The projection lies in [-K, K] (K = max |y| and the largest finite entry bound): clamping to
+    it keeps every constraint and moves no entry away from y. So a step bound beyond +-(2K + 1)
+    never binds and stands in for an infinite one, and no zero of any g_t lies beyond +-W.
+    """
+    K = y.abs().amax(-1, keepdim=True)
+    if bound_scale is not None:
         K = torch.maximum(K, bound_scale)
     R = 2.0 * K + 1.0
     lo = torch.maximum(lower, -R)
     up = torch.minimum(upper, R)
-    W = 2.0 * (K + (lo.abs() + up.abs()).sum(-1, keepdim=True) + 1.0)  # beyond every zero of every g_t
-    shape = y.shape[:-1]
-    per_step = 4 if box else 2
+    return lo, up, 2.0 * (K + (lo.abs() + up.abs()).sum(-1, keepdim=True) + 1.0)
+
+
+def _backward(xs: list[torch.Tensor], lo: list[torch.Tensor], up: list[torch.Tensor]) -> torch.Tensor:
+    """x_{n-1} = x*_{n-1}; x_{t-1} = clamp(x*_{t-1}, x_t - upper_t, x_t - lower_t) (per-step columns)."""
+    out = [xs[-1]]
+    for t in range(len(xs) - 1, 0, -1):
+        out.append(torch.clamp(xs[t - 1], out[-1] - up[t - 1], out[-1] - lo[t - 1]))
+    out.reverse()
+    return torch.cat(out, -1)
+
+
+def _dp_steps(y: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """The programme with step bounds only (n >= 2): g_t is continuous, two breakpoints per step.
+
+    The zero is interpolated between both neighbours rather than extrapolated from one with a stored
+    slope: breakpoints that round-off makes coincide then cannot pick the wrong piece.
+    """
+    n = y.shape[-1]
+    inf = torch.inf
+    lo, up, W = _finite_bounds(y, lower, upper, None)
+    shape = torch.broadcast_shapes(y.shape[:-1], lo.shape[:-1])
+    P = 2 + 2 * (n - 1)
+    b = y.new_full(shape + (P,), inf)  # unused slots: position and value +inf (never a neighbour)
+    v = y.new_full(shape + (P,), inf)
+    b[..., 0:1] = -W  # two sentinels keep the zero bracketed
+    b[..., 1:2] = W
+    v[..., 0:2] = b[..., 0:2] - y[..., 0:1]  # g_0(x) = x - y_0
+    offsets = torch.stack([lo, up], -1)  # where each step's two new breakpoints go, relative to x*
+    ys = y.expand(shape + (n,)).unbind(-1)  # per-step columns, taken once
+    los, ups = lo.unsqueeze(-1).unbind(-2), up.unsqueeze(-1).unbind(-2)
+    xs: list[torch.Tensor] = []
+    for t in range(n):
+        # 1. the zero of g_t, interpolated between its neighbours in value order
+        neg = v < 0
+        vl, il = torch.where(neg, v, -inf).max(-1, keepdim=True)
+        vr, ir = torch.where(neg, inf, v).min(-1, keepdim=True)
+        bl = b.gather(-1, il)
+        x = torch.addcdiv(bl, vl * (bl - b.gather(-1, ir)), vr - vl)
+        xs.append(x)
+        if t == n - 1:
+            break
+        # 2. the inner minimum: shift each side, mark the flat piece, add the next quadratic
+        b.add_(torch.where(neg, los[t], ups[t]))
+        k = 2 + 2 * t
+        torch.add(x, offsets[..., t, :], out=b[..., k:k + 2])
+        v[..., k:k + 2] = 0.0
+        v.add_(b).sub_(ys[t + 1].unsqueeze(-1))
+    return _backward(xs, los, ups)
+
+
+def _dp_box(y: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, dlo: torch.Tensor, dhi: torch.Tensor,
+            bound_scale: torch.Tensor) -> torch.Tensor:
+    """The programme with entry bounds (n >= 2): g_t jumps where a bound cuts it (a jump is two breakpoints
+    at one position, its left and right limits), so the zero lies between its two neighbours in value order."""
+    n = y.shape[-1]
+    inf = torch.inf
+    lo, up, W = _finite_bounds(y, lower, upper, bound_scale)
+    shape = torch.broadcast_shapes(y.shape[:-1], lo.shape[:-1])
+    per_step = 4
     P = 2 + per_step * (n - 1)
     b = y.new_full(shape + (P,), inf)  # unused slots: position and value +inf (never a neighbour)
     v = y.new_full(shape + (P,), inf)
     b[..., 0:1] = -W  # two sentinels keep the zero bracketed
     b[..., 1:2] = W
     v[..., 0:2] = b[..., 0:2] - y[..., 0:1]  # g_0(x) = x - y_0
-    # where each step's new breakpoints go, relative to x*: (..., n-1, 2 or 4)
-    offsets = torch.stack([lo, lo, up, up] if box else [lo, up], -1)
+    # where each step's new breakpoints go, relative to x*: (..., n-1, 4)
+    offsets = torch.stack([lo, lo, up, up], -1)
+    ys = y.expand(shape + (n,)).unbind(-1)  # per-step columns, taken once (each step is a few ops)
+    los, ups = lo.unsqueeze(-1).unbind(-2), up.unsqueeze(-1).unbind(-2)
     xs: list[torch.Tensor] = []
     for t in range(n):
         # 1. the zero of g_t between its two neighbours in value order, clamped to the domain
         neg = v < 0
         vl, il = torch.where(neg, v, -inf).max(-1, keepdim=True)
         vr, ir = torch.where(neg, inf, v).min(-1, keepdim=True)
-        bl, br = b.gather(-1, il), b.gather(-1, ir)
-        z = bl + vl * (bl - br) / (vr - vl)
-        if box:
-            x = torch.clamp(z, dlo[..., t:t + 1], dhi[..., t:t + 1])
-            g = _value_at_clamp(b, v, x, z)
-        else:
-            x = z
+        bl = b.gather(-1, il)
+        z = torch.addcdiv(bl, vl * (bl - b.gather(-1, ir)), vr - vl)
+        x = torch.clamp(z, dlo[..., t:t + 1], dhi[..., t:t + 1])
+        g = _value_at_clamp(b, v, x, z)
         xs.append(x)
         if t == n - 1:
             break
         # 2. the inner minimum: shift each side, mark the flat piece, add the next quadratic
-        lo_t, up_t = lo[..., t:t + 1], up[..., t:t + 1]
-        if box:
-            right = torch.where(v > 0, b >= x, b > x)
-            v = torch.where(right, v.clamp_min(0.0), v.clamp_max(0.0))  # no-op unless clamped: cut at the domain
-        else:
-            right = ~neg
-        b.add_(torch.where(right, up_t, lo_t))
+        right = torch.where(v > 0, b >= x, b > x)
+        v = torch.where(right, v.clamp_min(0.0), v.clamp_max(0.0))  # no-op unless clamped: cut at the domain
+        b.add_(torch.where(right, ups[t], los[t]))
         k = 2 + per_step * t
-        b[..., k:k + per_step] = x + offsets[..., t, :]
+        torch.add(x, offsets[..., t, :], out=b[..., k:k + per_step])
         v[..., k:k + per_step] = 0.0
-        if box:
-            v[..., k:k + 1] = g.clamp_max(0.0)  # left of the flat piece: g_t at its lower-clamped end
-            v[..., k + 3:k + 4] = g.clamp_min(0.0)  # right of it: g_t at its upper-clamped end
-        v.add_(b).sub_(y[..., t + 1:t + 2])
-    # backward: each earlier entry is its own minimiser, clamped to what the later entry allows
-    out = torch.cat(xs, -1)
-    for t in range(n - 1, 0, -1):
-        nxt = out[..., t:t + 1]
-        out[..., t - 1:t] = torch.clamp(out[..., t - 1:t], nxt - up[..., t - 1:t], nxt - lo[..., t - 1:t])
-    # a sequence that already meets every bound is its own projection: return it bit for bit
-    d = y[..., 1:] - y[..., :-1]
-    inside = ((d >= lower) & (d <= upper)).all(-1, keepdim=True)
-    if box:
-        inside &= ((y >= dlo) & (y <= dhi)).all(-1, keepdim=True)
-    return torch.where(inside, y, out)
+        v[..., k:k + 1] = g.clamp_max(0.0)  # left of the flat piece: g_t at its lower-clamped end
+        v[..., k + 3:k + 4] = g.clamp_min(0.0)  # right of it: g_t at its upper-clamped end
+        v.add_(b).sub_(ys[t + 1].unsqueeze(-1))
+    return _backward(xs, los, ups)
 
 
 def _value_at_clamp(b: torch.Tensor, v: torch.Tensor, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
