@@ -162,10 +162,11 @@ class FastProjector:
     """Euclidean projection onto the intersection of the given row blocks, for (B, H, D) tensors."""
 
     def __init__(self, blocks: Sequence[RowBlock], horizon: int, dim: int,
-                 settings: AdmmSettings | None = None) -> None:
+                 settings: AdmmSettings | None = None, *, structured: bool = True) -> None:
         self.horizon = horizon
         self.dim = dim
         self.settings = settings or AdmmSettings()
+        self.structured = structured  # False: every stack through the ADMM (the old fast path, for benchmarks)
         self.groups: list[_Group] = []
         self._compile(list(blocks))
 
@@ -253,9 +254,9 @@ class FastProjector:
             R = np.stack([r for r, _ in members])
             Vs = np.stack([v for _, v in members])
             entries, lo_g, hi_g = uniq[Vs], lo_a[R], hi_a[R]
-            if balls:
+            if balls or not self.structured:
                 self.groups.append(_AdmmGroup(entries, lo_g, hi_g, BatchedADMM(first_local, eq, balls, self.settings),
-                                              center=ctr_a[R], radius=rad_a[R]))
+                                              center=ctr_a[R] if balls else None, radius=rad_a[R] if balls else None))
             elif first_local.shape[1] == 1:
                 low, high = _interval_of_rows(first_local[:, 0], lo_g, hi_g)
                 if (low > high).any():
