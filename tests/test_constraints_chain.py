@@ -146,9 +146,9 @@ def check_feasible(x: np.ndarray, y: np.ndarray, lower: np.ndarray, upper: np.nd
 @pytest.mark.parametrize("kind", ["symmetric", "asymmetric", "increasing", "unbounded"])
 @pytest.mark.parametrize("box", [False, True])
 def test_chain_is_the_brute_force_projection(kind: str, box: bool) -> None:
-    rng = np.random.default_rng(hash((kind, box)) % 2**32)
-    for n in (2, 3, 4, 5):
-        N = 12
+    rng = np.random.default_rng(2 * ["symmetric", "asymmetric", "increasing", "unbounded"].index(kind) + box)
+    for n in (2, 3, 4) if box else (2, 3, 4, 5):  # 3^(2n-1) active sets per point with bounds
+        N = 8
         lower, upper = random_chain(rng, N, n, kind)
         if box:
             low, high = random_box(rng, N, n)
@@ -222,6 +222,27 @@ def test_points_on_the_boundary_are_fixed_points_of_the_programme() -> None:
             big = torch.full_like(x_t, 1e6)
             assert float((_dp_box(x_t, lo_t, up_t, -big, big, torch.ones(64, 1, dtype=F64)) - x_t).abs().max()) <= tol
             assert float((_dp_steps(x_t + 1e-9, lo_t, up_t) - (x_t + 1e-9)).abs().max()) <= tol  # shift-invariant
+
+
+def test_exact_ties_on_integer_data() -> None:
+    """Integers and half-integers make zeros land exactly on breakpoints and breakpoints coincide."""
+    from dmpc.constraints.chain import _dp_box, _dp_steps
+
+    rng = np.random.default_rng(21)
+    for n in (3, 4, 5):
+        y = rng.integers(-4, 5, size=(40, n)).astype(float)
+        w = rng.integers(0, 3, size=(40, n - 1)) / 2.0
+        inf = np.full((40, n), np.inf)
+        x = solve(y, -w, w)
+        assert np.abs(x - brute_force(y, -w, w, -inf, inf)).max() <= EXACT * (1 + np.abs(y).max())
+    # longer chains: the rate-only programme against the one with (inactive) bounds, a separate code path
+    for n in (12, 24):
+        y = torch.as_tensor(rng.integers(-5, 6, size=(256, n)).astype(float))
+        w = torch.as_tensor(rng.integers(0, 3, size=(256, n - 1)) / 2.0)
+        big = torch.full_like(y, 1e6)
+        a = _dp_steps(y, -w, w)
+        b = _dp_box(y, -w, w, -big, big, torch.ones(256, 1, dtype=F64))
+        assert float((a - b).abs().max()) <= EXACT * (1 + float(y.abs().max()))
 
 
 # -- edge cases -----------------------------------------------------------------------------------

@@ -12,8 +12,9 @@ Method: dynamic programming over t, exact (to round-off) after n steps, with no 
 tolerance. The cost-to-come ``f_t(x)``, the least ``1/2 sum_{s <= t} (x_s - y_s)^2`` over x_0..x_{t-1}
 with x_t = x, is convex and piecewise quadratic; its derivative ``g_t`` is nondecreasing and piecewise
 linear (with upward jumps where a bound cuts it off). ``g_t`` is stored as breakpoints (position,
-value) in no particular order: because g_t is monotone, the largest negative value and the smallest
-nonnegative one are the two breakpoints around its zero. One step:
+value; without entry bounds also the slope of the piece to the left) in no particular order:
+because g_t is monotone, the largest negative value and the smallest nonnegative one are the two
+breakpoints around its zero. One step:
 
 1. ``x*_t``: the zero of g_t (linear interpolation between those two), clamped to the domain of f_t,
    which the bounds make an interval ``[dlo_t, dhi_t]`` computed once per set;
@@ -118,38 +119,44 @@ def _backward(xs: list[torch.Tensor], lo: list[torch.Tensor], up: list[torch.Ten
 def _dp_steps(y: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
     """The programme with step bounds only (n >= 2): g_t is continuous, two breakpoints per step.
 
-    The zero is interpolated between both neighbours rather than extrapolated from one with a stored
-    slope: breakpoints that round-off makes coincide then cannot pick the wrong piece.
+    Each breakpoint also keeps the slope of the piece to its left, so one neighbour finds the zero:
+    ``x* = b - v / s`` at the breakpoint with the smallest nonnegative value, where ``1 / v`` is
+    largest (unused slots hold +inf, and 1 / inf = 0). A breakpoint within round-off of x* (value at
+    most ``tie``) goes left with the left part, onto x* + lower where the new breakpoint has its slope:
+    left on the right, it would sit on the new flat piece's end with another piece's slope.
     """
     n = y.shape[-1]
     inf = torch.inf
     lo, up, W = _finite_bounds(y, lower, upper, None)
     shape = torch.broadcast_shapes(y.shape[:-1], lo.shape[:-1])
     P = 2 + 2 * (n - 1)
+    tie = 1e-12 * P * W  # values are sums of at most P terms of size at most W
     b = y.new_full(shape + (P,), inf)  # unused slots: position and value +inf (never a neighbour)
     v = y.new_full(shape + (P,), inf)
+    s = y.new_ones(shape + (P,))
     b[..., 0:1] = -W  # two sentinels keep the zero bracketed
     b[..., 1:2] = W
-    v[..., 0:2] = b[..., 0:2] - y[..., 0:1]  # g_0(x) = x - y_0
+    v[..., 0:2] = b[..., 0:2] - y[..., 0:1]  # g_0(x) = x - y_0, slope 1
     offsets = torch.stack([lo, up], -1)  # where each step's two new breakpoints go, relative to x*
     ys = y.expand(shape + (n,)).unbind(-1)  # per-step columns, taken once
     los, ups = lo.unsqueeze(-1).unbind(-2), up.unsqueeze(-1).unbind(-2)
     xs: list[torch.Tensor] = []
     for t in range(n):
-        # 1. the zero of g_t, interpolated between its neighbours in value order
-        neg = v < 0
-        vl, il = torch.where(neg, v, -inf).max(-1, keepdim=True)
-        vr, ir = torch.where(neg, inf, v).min(-1, keepdim=True)
-        bl = b.gather(-1, il)
-        x = torch.addcdiv(bl, vl * (bl - b.gather(-1, ir)), vr - vl)
+        # 1. the zero of g_t on the piece left of its smallest nonnegative breakpoint
+        _, ir = v.reciprocal().max(-1, keepdim=True)
+        sr = s.gather(-1, ir)
+        x = b.gather(-1, ir) - v.gather(-1, ir) / sr
         xs.append(x)
         if t == n - 1:
             break
-        # 2. the inner minimum: shift each side, mark the flat piece, add the next quadratic
-        b.add_(torch.where(neg, los[t], ups[t]))
+        # 2. the inner minimum: shift each side, split the piece at x* around a flat one, add the quadratic
+        b.add_(torch.where(v <= tie, los[t], ups[t]))
         k = 2 + 2 * t
         torch.add(x, offsets[..., t, :], out=b[..., k:k + 2])
+        s[..., k:k + 1] = sr  # the left part of the split piece ends at x* + lower
+        s[..., k + 1:k + 2] = 0.0  # the flat piece ends at x* + upper
         v[..., k:k + 2] = 0.0
+        s.add_(1.0)
         v.add_(b).sub_(ys[t + 1].unsqueeze(-1))
     return _backward(xs, los, ups)
 
