@@ -144,8 +144,8 @@ def test_repeated_plans_near_the_boundary() -> None:
         assert float(s.violation(x).max()) <= 1e-6
         y = x + 1e-3 * torch.randn(x.shape, dtype=x.dtype, generator=g)
         y[:, 0] = x[:, 0]  # the sampler re-imposes step 0
-    stats = s.cvxpy_projector().stats
-    assert stats["failed"] == 0 and sum(stats.values()) == 20
+    stats = s.cvxpy_projector().stats  # per solved group: a call solves the barely-outside ones apart
+    assert stats["failed"] == 0 and 20 <= sum(stats.values()) <= 40
 
 
 def test_fallback_chain_takes_over_when_a_solver_gives_up() -> None:

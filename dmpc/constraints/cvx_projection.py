@@ -1,29 +1,29 @@
 """The exact path: one cvxpy problem projects the candidates at once; plus cvxpy emptiness checks.
 
-The problem is ``minimize ||D||_F^2 subject to <every member's constraints on Y + S * D>``, where Y
-is a cvxpy Parameter holding the columns the members read, for the candidates and steps stacked as
-(b * H, k) rows (row ``i * H + t`` is step t of the i-th candidate solved), S (same shape) holds each
-candidate's scale, and the projection is ``Y + S * D``. Candidates share no constraint, so weighting
-each one's squared displacement by ``1 / S^2`` leaves every solution unchanged; the scale is the
-candidate's largest violation, at most 1, so that a candidate barely outside the set (a boundary
-point nudged by the sampler) is solved at the size of its own displacement rather than at the
-solvers' absolute tolerance (an interior-point gap g otherwise leaves an error of about sqrt(g):
-measured 1e-4 for a candidate 2e-11 outside a polytope-and-ball set). The problem is DPP, compiled
-once per batch size and solver and cached. Members say what they require through
-``cvxpy_constraints``, reading the trajectory expression through a :class:`CvxGrid`.
+The problem is ``minimize ||D||_F^2 subject to <every member's constraints on Y + S D>``, where Y is
+a cvxpy Parameter holding the columns the members read, for the candidates and steps stacked as
+(b * H, k) rows (row ``i * H + t`` is step t of the i-th candidate solved), S is a scalar scale and
+the projection is ``Y + S D``. With S = 1 for candidates well outside the set and S = their largest
+violation for those barely outside it (a boundary point nudged by the sampler), each is solved at
+the size of its own displacement rather than at the solvers' absolute tolerance: an interior-point
+gap g otherwise leaves an error of about sqrt(g) (measured: 1e-4 for a candidate 2e-11 outside a
+polytope-and-ball set, 4e-12 zoomed). The problem is DPP, compiled once per batch size and solver
+and cached. Members say what they require through ``cvxpy_constraints``, reading the trajectory
+expression through a :class:`CvxGrid`.
 
 Each call:
 
 1. returns the candidates that already satisfy every member (violation <= :data:`INSIDE_TOL`
    (1 + max |y|)) as they are: they are their own projection, and a point on the boundary is exactly
    the degenerate problem interior-point solvers stall on ("InsufficientProgress");
-2. solves the others, padded by repeating one of them to the next power of two (so at most
+2. solves the others in two groups, those violating by at most :data:`NEAR` (1 + max |y|) and the
+   rest, each padded by repeating one of its candidates to the next power of two (so at most
    log2(B) + 1 problem sizes are ever compiled), trying in turn :data:`ATTEMPTS`: Clarabel with
    tight tolerances (gap 1e-14, feasibility 1e-12, 50 iterations), OSQP with polishing (an exact
    active-set solve; only for problems without second-order cones), Clarabel with its default
    tolerances and 500 iterations, SCS at 1e-9. The first that reports a solution is taken;
-   ``stats`` counts which attempt solved each call (``stats["inside"]`` the calls with nothing to
-   solve, ``stats["failed"]`` the calls no attempt solved, which raise :class:`DmpcError`).
+   ``stats`` counts which attempt solved each group (``stats["inside"]`` the calls with nothing to
+   solve, ``stats["failed"]`` the groups no attempt solved, which raise :class:`DmpcError`).
 
 Measured over outside, boundary and inside points against exact references (closed forms, the
 chain DP of :mod:`dmpc.constraints.chain`, KKT-checked polished solves, a multiplier bisection for
@@ -52,6 +52,7 @@ SOLVED = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 EMPTY = (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE)
 ACCURACY = 1e-5  # max |cvxpy - exact| / (1 + max |y|), measured (see the module docstring)
 INSIDE_TOL = 1e-12  # a candidate violating no constraint by more than this (x (1 + max |y|)) is returned as is
+NEAR = 1e-3  # candidates violating by at most this (x (1 + max |y|)) are solved apart, zoomed in
 
 
 @dataclass(frozen=True)
@@ -125,7 +126,7 @@ class CvxpyProjector:
         self.cols = union_columns(self.members)
         self._problems: dict[tuple[int, str], Compiled] = {}
         self.last_objective: float = float("nan")  # squared distance moved, summed over the batch
-        self.stats: Counter[str] = Counter()  # which attempt solved each call; "inside", "failed"
+        self.stats: Counter[str] = Counter()  # which attempt solved each group; "inside", "failed"
 
     def problem(self, batch: int, solver: str = cp.CLARABEL) -> Compiled:
         """(problem, Y, S, D) for ``batch`` candidates; one instance per solver keeps each one's compiled cache."""
@@ -133,10 +134,10 @@ class CvxpyProjector:
         if key not in self._problems:
             grid = CvxGrid(batch, self.horizon, self.cols)
             shape = (batch * self.horizon, len(self.cols))
-            D = cp.Variable(shape)  # the displacement in units of its candidate's scale S
+            D = cp.Variable(shape)  # the displacement in units of the scale S
             Y = cp.Parameter(shape)
-            S = cp.Parameter(shape, nonneg=True)
-            Z = Y + cp.multiply(S, D)
+            S = cp.Parameter(nonneg=True)
+            Z = Y + S * D
             cons = [c for m in self.members for c in m.cvxpy_constraints(Z, grid)]
             prob = cp.Problem(cp.Minimize(cp.sum_squares(D)), cons)
             assert prob.is_dpp(), "projection problem must be DPP"
@@ -152,25 +153,33 @@ class CvxpyProjector:
         y = tau[..., cols].to(torch.float64).cpu().numpy()  # (B, H, k)
         out = tau.clone()
         viol = torch.stack([m.violation(tau) for m in self.members], 0).amax(0)  # type: ignore[attr-defined]
-        todo = np.flatnonzero((viol > INSIDE_TOL * (1.0 + float(np.abs(y).max()))).cpu().numpy())
+        viol_np = viol.cpu().numpy()
+        y_scale = 1.0 + float(np.abs(y).max())
+        todo = np.flatnonzero(viol_np > INSIDE_TOL * y_scale)
         if todo.size == 0:
             self.stats["inside"] += 1
             self.last_objective = 0.0
             return out
-        size = min(B, 1 << int(np.ceil(np.log2(todo.size))))
-        rows = np.concatenate([todo, np.full(size - todo.size, todo[0])])
-        y_solve = y[rows].reshape(size * H, len(cols))
-        scale = np.repeat(np.minimum(viol.cpu().numpy()[rows], 1.0), H * len(cols)).reshape(size * H, len(cols))
-        d = self._solve(size, y_solve, scale).reshape(size, H, len(cols))[:todo.size]
-        self.last_objective = float((d ** 2).sum())
-        z = torch.as_tensor(y[todo] + d, dtype=tau.dtype, device=tau.device)
-        idx = torch.as_tensor(todo, device=tau.device)
-        solved = out[idx]
-        solved[..., cols] = z
-        out[idx] = solved
+        solved = out[torch.as_tensor(todo, device=tau.device)]
+        self.last_objective = 0.0
+        near = viol_np[todo] <= NEAR * y_scale
+        for group in (todo[near], todo[~near]):  # barely outside, and the rest
+            if group.size == 0:
+                continue
+            size = min(B, 1 << int(np.ceil(np.log2(group.size))))
+            rows = np.concatenate([group, np.full(size - group.size, group[0])])
+            scale = min(1.0, float(viol_np[group].max()))
+            d = self._solve(size, y[rows].reshape(size * H, len(cols)), scale).reshape(size, H, len(cols))
+            d = d[:group.size]
+            self.last_objective += float((d ** 2).sum())
+            pos = torch.as_tensor(np.searchsorted(todo, group), device=tau.device)
+            part = solved[pos]
+            part[..., cols] = torch.as_tensor(y[group] + d, dtype=tau.dtype, device=tau.device)
+            solved[pos] = part
+        out[torch.as_tensor(todo, device=tau.device)] = solved
         return out
 
-    def _solve(self, size: int, y: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    def _solve(self, size: int, y: np.ndarray, scale: float) -> np.ndarray:
         """The displacement of the stacked points ``y``: the first attempt of the chain that reports a solution."""
         errors = []
         for att in self.attempts:
