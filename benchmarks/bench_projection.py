@@ -20,7 +20,9 @@ torch thread it is the work done) and p50 wall time. Ratios from the same run: f
 old (the old fast path: every set with rows through the batched ADMM, as before the chain and clamp
 solvers; closed forms are unchanged, shown as "="), and fast / GEMM (the time of one 256^3 float32
 matmul measured at start, so rows compare across machines). Errors: the largest |fast - exact| over
-the inputs both paths saw, and the largest violation of the fast outputs.
+the inputs both paths saw, and the largest violation of the fast outputs. The exact path is timed up
+to ``--exact-max-batch`` (64): cvxpy's compilation of the stacked 2-ball problem took 10 s and
+1.8 GB at B = 64 and was killed for memory at B = 256.
 
 ``--stress N`` runs N calls of the exact path per set and batch size (B = 1 and 16), cycling inputs
 outside, exactly on the boundary (fast projections of outside points), nudged off the boundary
@@ -172,7 +174,7 @@ def run_table(args: argparse.Namespace) -> None:
             fast_outs, fast_cpu, fast_wall = timed(s.project, raw)
             viol = max(float(s.violation(o).max()) for o in fast_outs)
             exact = err = None
-            if not args.skip_cvxpy:
+            if not args.skip_cvxpy and args.exact_max_batch >= B:
                 n_exact = min(len(raw), 6 if B <= 16 else 3)
                 exact_outs, e_cpu, e_wall = timed(s.project_cvxpy, raw[:n_exact])  # type: ignore[attr-defined]
                 exact = e_wall  # cvxpy works in other threads too: wall time
@@ -281,6 +283,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="random batches, or the sets' projections plus small noise (see above)")
     ap.add_argument("--skip-cvxpy", action="store_true", help="do not time the exact path")
     ap.add_argument("--skip-old", action="store_true", help="do not time the old fast path")
+    ap.add_argument("--exact-max-batch", type=int, default=64, metavar="B",
+                    help="time the exact path only up to this batch size (default 64: compiling the 2-ball "
+                         "problem for 256 candidates takes more memory than a 24 GiB machine has)")
     ap.add_argument("--stress", type=int, default=0, metavar="N", help="stress the exact path with N calls per case")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)

@@ -8,15 +8,16 @@ builder        set                                        fast path (``method="f
 ``polytope``   ``A x_t <= b`` at every selected step      batched ADMM + polish (exact on success)
 ``norm_ball``  ``||x_t - center||_p <= radius``, p 1/2/inf  closed form (l1: sort-based, exact)
 ``affine_eq``  ``A x_t = b`` at every selected step       closed form ``x - A^+ (A x - b)``
-``rate_limit`` ``|x_t - x_{t-1}| <= delta`` elementwise,  batched ADMM + polish, one problem per
-               i.e. ``||x_t - x_{t-1}||_inf <= delta``     element (the inf-norm decouples elements)
+``rate_limit`` ``|x_t - x_{t-1}| <= delta`` elementwise,  exact dynamic programme over t, one chain per
+               i.e. ``||x_t - x_{t-1}||_inf <= delta``     element (:mod:`dmpc.constraints.chain`)
 =============  =========================================  ===========================================
 
 ``method="cvxpy"`` solves the exact projection of all candidates in one stacked cvxpy problem
-(see :mod:`dmpc.constraints.cvx_projection`). Both paths return the Euclidean projection. The closed
-forms and the polished ADMM instances are exact to round-off, ADMM instances that stop on the residual
-test are within about 1e-8; so the two paths agree to cvxpy's own accuracy (usually 1e-7, about 5e-5
-at worst in degenerate problems).
+(see :mod:`dmpc.constraints.cvx_projection`, within ``ACCURACY`` = 1e-5 of the true projection,
+relative to 1 + max |y|). Both paths return the Euclidean projection: the closed forms, the chain
+programme and the polished ADMM instances are exact to round-off, ADMM instances that stop on the
+residual test are within about 1e-8; tests/test_constraints_exactness.py holds every fast path to
+the exact path's accuracy.
 """
 
 from __future__ import annotations

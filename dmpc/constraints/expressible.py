@@ -2,7 +2,7 @@
 
 An :class:`ExpressibleSet` knows which trajectory entries it reads (a :class:`Selection`) and
 describes itself twice, independently: as :class:`RowBlock`\\ s (linear rows with interval or
-p-norm-ball cones) for the batched ADMM of :mod:`dmpc.constraints.fast_projection`, and as cvxpy
+p-norm-ball cones) for the fast projector of :mod:`dmpc.constraints.fast_projection`, and as cvxpy
 constraints for the exact path of :mod:`dmpc.constraints.cvx_projection`. That double description
 is what lets :class:`~dmpc.constraints.intersection.Intersection` solve one joint problem for
 several sets on either path. ``method`` picks the path of :meth:`project`; sets with a closed-form

@@ -5,8 +5,10 @@
 * ``method="cvxpy"``: one joint cvxpy problem with every member's constraints (all members must be
   dmpc's built-in, cvxpy-expressible sets), solved for all candidates at once.
 * ``method="fast"``: the rows of every built-in member (boxes included, their rate limits as exact
-  rows) go into one :class:`~dmpc.constraints.fast_projection.FastProjector`, i.e. one joint ADMM
-  (split into independent components), which gives the exact Euclidean projection onto the
+  rows) go into one :class:`~dmpc.constraints.fast_projection.FastProjector`, which splits them into
+  independent components and solves each stack of alike components exactly: a clamp for bounds on
+  one entry (several boxes), the chain programme for rate limits with or without bounds on the same
+  element, a joint ADMM for the rest. That gives the exact Euclidean projection onto the
   intersection. Members of other types (plugins) are combined with that joint set by Dykstra's
   alternating projection, which converges to the projection onto the intersection when every
   member's ``project`` is a Euclidean projection.
