@@ -406,3 +406,30 @@ def test_non_finite_input_raises_naming_the_constraint(name: str, bad: float) ->
         assert "candidate 5, step 3, column 2" in msg
     assert isinstance(exc.value, DmpcError)
 
+
+
+def test_nan_plan_through_a_builtin_projection_is_a_failed_plan() -> None:
+    """The sampler turns the projection's NonFiniteError on a NaN trajectory into a failed plan."""
+    from dmpc.diffusion import DDPMScheduler, Denoiser, DenoiserWrapper, Normalizer
+    from dmpc.sampler import DiffusionSampler, NonFinitePlanError
+    from dmpc.toy import DT, point_mass_layout
+
+    class NaNDenoiser(Denoiser):
+        def forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+            return torch.full_like(x_k, float("nan"))
+
+    class Reward:
+        def __call__(self, traj: Any) -> Any:
+            total = traj.data.sum((1, 2))
+            return type("R", (), {"total": total, "terms": {}})()
+
+    layout, horizon = point_mass_layout(), 10
+    box = registry.get("constraint", "box").bind(BuildContext(layout=layout, horizon=horizon, dt=DT),
+                                                 {"field": "force", "low": -1.0, "high": 1.0}, "constraints.box")
+    box.name = "force_box"  # the task loader names a set after its YAML key
+    normalizer = Normalizer.fit(torch.randn(64, horizon, layout.dim, generator=torch.Generator().manual_seed(0)))
+    sampler = DiffusionSampler(DenoiserWrapper(NaNDenoiser(horizon, layout.dim), normalizer), DDPMScheduler(5),
+                               Reward(), box, layout, DT, n_candidates=4)  # type: ignore[arg-type]
+    with pytest.raises(NonFinitePlanError) as exc:
+        sampler.plan(torch.zeros(2, 4), generator=torch.Generator().manual_seed(0))
+    assert isinstance(exc.value.__cause__, NonFiniteError) and str(exc.value.__cause__).startswith("force_box: ")
