@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -25,14 +25,6 @@ RNG = np.random.default_rng(7)
 POLY_A = RNG.normal(size=(20, 12))
 POLY_B = RNG.uniform(0.5, 1.5, size=20)  # contains a ball around 0, so it is never empty
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    """The projections work on small matrices: intra-op threads only add contention on a busy CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def batch(seed: int = 0, scale: float = 2.0, dtype: torch.dtype = torch.float64) -> torch.Tensor:
@@ -411,8 +403,8 @@ def test_non_finite_input_raises_naming_the_constraint(name: str, bad: float) ->
 def test_nan_plan_through_a_builtin_projection_is_a_failed_plan() -> None:
     """The sampler turns the projection's NonFiniteError on a NaN trajectory into a failed plan."""
     from dmpc.diffusion import DDPMScheduler, Denoiser, DenoiserWrapper, Normalizer
+    from dmpc.robots.point_mass import DT, point_mass_layout
     from dmpc.sampler import DiffusionSampler, NonFinitePlanError
-    from dmpc.toy import DT, point_mass_layout
 
     class NaNDenoiser(Denoiser):
         def forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:

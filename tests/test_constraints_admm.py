@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -22,13 +20,6 @@ F64 = torch.float64
 pytestmark = [pytest.mark.filterwarnings("ignore:The problem includes expressions:UserWarning"),
               pytest.mark.filterwarnings("ignore:Solution may be inaccurate:UserWarning")]
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def reference(A: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterator
 
 import cvxpy as cp
 import numpy as np
@@ -28,13 +27,6 @@ CVX = 1e-5  # |DP - cvxpy| / (1 + max |y|): cvxpy's accuracy (see dmpc.constrain
 FEAS = 1e-12  # constraint violation of the DP output, relative to 1 + max |y|
 pytestmark = [pytest.mark.filterwarnings("ignore:Solution may be inaccurate:UserWarning")]
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def solve(y: np.ndarray, lower: np.ndarray, upper: np.ndarray, low: np.ndarray | None = None,

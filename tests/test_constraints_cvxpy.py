@@ -8,7 +8,7 @@ polytope projections.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import cvxpy as cp
 import numpy as np
@@ -31,13 +31,6 @@ POLY_A = RNG.normal(size=(20, 12))
 POLY_B = RNG.uniform(0.5, 1.5, size=20)
 pytestmark = [pytest.mark.filterwarnings("ignore:Solution may be inaccurate:UserWarning")]
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def build(kind: str, **params: object) -> ConstraintSet:

@@ -10,7 +10,7 @@ from y than any other point of the set (checked against sampled feasible points)
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -33,13 +33,6 @@ POLY_A, POLY_B = RNG.normal(size=(30, 12)), RNG.uniform(0.5, 1.5, 30)
 FEAS = 1e-8  # violation of a fast output, relative to 1 + max |y|
 pytestmark = [pytest.mark.filterwarnings("ignore:Solution may be inaccurate:UserWarning")]
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def snippet(name: str) -> ConstraintSet:
