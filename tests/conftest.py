@@ -65,3 +65,20 @@ def run_cli(*args: str, cwd: Path | None = None) -> CliResult:
     finally:
         os.chdir(old)
     return CliResult(code, out.getvalue(), err.getvalue())
+
+
+@pytest.fixture(scope="session")
+def point_mass_prior(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny point-mass prior (40 steps of a small U-Net on scripted episodes), H = 11."""
+    import torch
+
+    from dmpc.apps.train import TrainConfig, train_on_windows
+    from dmpc.robots.point_mass import generate_dataset, point_mass_layout
+
+    out = tmp_path_factory.mktemp("pm") / "ckpt"
+    windows = generate_dataset(num_episodes=32, length=24, horizon=12, stride=4, seed=0)
+    cfg = TrainConfig(out=str(out), horizon=11, steps=40, batch_size=64, warmup_steps=2, save_every=40,
+                      val_every=40, log_every=20, model="unet",
+                      model_kwargs={"channels": 8, "channel_mults": [1, 2], "groups": 4, "emb_dim": 8})
+    train_on_windows(windows.to(torch.float32), point_mass_layout(), cfg, dt=0.1)
+    return out

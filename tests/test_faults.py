@@ -8,11 +8,7 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 from conftest import run_cli
-
-from dmpc.apps.train import TrainConfig, train_on_windows
-from dmpc.robots.point_mass import generate_dataset, point_mass_layout
 
 FLAKY = '''
 import torch
@@ -32,17 +28,6 @@ def flaky_l2(traj: Trajectory, *, every: int = 3, how: str = "nan") -> torch.Ten
         return torch.full((traj.batch,), float("nan"))
     return -traj.get("pos").pow(2).sum(-1).mean(-1)
 '''
-
-
-@pytest.fixture(scope="module")
-def point_mass_prior(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("pm") / "ckpt"
-    windows = generate_dataset(num_episodes=32, length=24, horizon=12, stride=4, seed=0)
-    cfg = TrainConfig(out=str(out), horizon=11, steps=40, batch_size=64, warmup_steps=2, save_every=40,
-                      val_every=40, log_every=20, model="unet",
-                      model_kwargs={"channels": 8, "channel_mults": [1, 2], "groups": 4, "emb_dim": 8})
-    train_on_windows(windows.to(torch.float32), point_mass_layout(), cfg, dt=0.1)
-    return out
 
 
 def _task(folder: Path, ckpt: Path, every: int, how: str) -> Path:

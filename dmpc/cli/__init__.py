@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "validate": ("dmpc.cli.validate", "compose and check a task as `run` would, short of stepping physics"),
     "plugins": ("dmpc.cli.plugins", "list every reward term and constraint with its parameters"),
     "layout": ("dmpc.cli.layout", "list a robot's trajectory layout: fields, elements, units and frames"),
+    "calibrate": ("dmpc.cli.calibrate", "choose the strongest reward weight that keeps tracking (Table I rule)"),
     "collect": ("dmpc.cli.collect", "run the demonstrator and write episodes to a dataset (resumable)"),
     "train": ("dmpc.cli.train", "train the diffusion prior on a dataset (x0 loss, EMA, resumable)"),
     "train-reward": ("dmpc.cli.train_reward", "train a neural reward model f(tau_k, k) on a dataset label"),

@@ -5,7 +5,10 @@ Over every executed env step of a run (all episodes):
 - ``velocity_error`` E_v = mean_t ||v_xy - c_xy|| / ||c_xy|| over the steps whose planar command is
   non-zero (v: ``base_lin_vel`` in the body frame, c: the command);
 - ``energy_per_meter`` = sum_t mech_power dt / horizontal distance travelled (J/m);
-- ``mean_power`` (W) and ``distance`` (m, horizontal path length of the trunk).
+- ``mean_power`` (W) and ``distance`` (m, horizontal path length of the trunk);
+- ``tracking_lin_exp`` = mean_t exp(-||v_xy - c_xy||^2 / 0.25) and ``tracking_yaw_exp`` = mean_t
+  exp(-(w_z - c_yaw)^2 / 0.25): the exponential tracking measures of the paper's Table I protocol (the
+  legged_gym family's tracking rewards, sigma 0.25), 1 when tracking is perfect.
 """
 
 from __future__ import annotations
@@ -21,7 +24,10 @@ class Go2Metrics:
     columns = ("vx", "vy", "yaw_rate", "cmd_vx", "cmd_vy", "cmd_yaw", "base_height", "mech_power", "base_x",
                "base_y")
     labels = {"velocity_error": ("velocity error E_v", ".1%"), "energy_per_meter": ("energy per meter (J/m)", ".1f"),
-              "mean_power": ("mean mechanical power (W)", ".1f"), "distance": ("distance travelled (m)", ".1f")}
+              "mean_power": ("mean mechanical power (W)", ".1f"), "distance": ("distance travelled (m)", ".1f"),
+              "tracking_lin_exp": ("tracking exp(-|v - c|^2 / 0.25), planar", ".4f"),
+              "tracking_yaw_exp": ("tracking exp(-(w - c)^2 / 0.25), yaw", ".4f")}
+    sigma = 0.25
 
     def __init__(self, dt: float) -> None:
         self.dt = float(dt)
@@ -30,6 +36,8 @@ class Go2Metrics:
         self.energy = 0.0
         self.distance = 0.0
         self.positions: dict[int, np.ndarray] = {}
+        self.track_lin: list[float] = []
+        self.track_yaw: list[float] = []
 
     def start(self, key: int, info: dict[str, Any]) -> None:
         """Env episode ``key`` starts from the reset ``info``."""
@@ -41,6 +49,9 @@ class Go2Metrics:
         cmd_norm = float(np.linalg.norm(c[:2]))
         if cmd_norm > 1e-6:
             self.vel_err.append(float(np.linalg.norm(v[:2] - c[:2]) / cmd_norm))
+        self.track_lin.append(float(np.exp(-float(np.sum((v[:2] - c[:2]) ** 2)) / self.sigma)))
+        w = np.asarray(info["base_ang_vel"])
+        self.track_yaw.append(float(np.exp(-float((w[2] - c[2]) ** 2) / self.sigma)))
         power = float(info["mech_power"])
         self.power.append(power)
         self.energy += power * self.dt
@@ -56,4 +67,6 @@ class Go2Metrics:
             "energy_per_meter": self.energy / self.distance if self.distance > 1e-3 else None,
             "mean_power": float(np.mean(self.power)) if self.power else 0.0,
             "distance": self.distance,
+            "tracking_lin_exp": float(np.mean(self.track_lin)) if self.track_lin else None,
+            "tracking_yaw_exp": float(np.mean(self.track_yaw)) if self.track_yaw else None,
         }

@@ -43,10 +43,12 @@ class PointMassRecipe(ScriptedRecipe):
 
 
 class GoalMetrics:
-    """``goal_distance``: mean distance to the env's goal over the executed steps (when it has one)."""
+    """``goal_distance``: mean distance to the env's goal over the executed steps (when it has one), and
+    ``goal_tracking_exp`` = mean exp(-d^2 / 0.25), 1 at the goal (a tracking measure for ``dmpc calibrate``)."""
 
     columns = ("x", "y", "goal_distance")
-    labels = {"goal_distance": ("mean distance to the goal", ".3f")}
+    labels = {"goal_distance": ("mean distance to the goal", ".3f"),
+              "goal_tracking_exp": ("goal tracking exp(-d^2 / 0.25)", ".4f")}
 
     def __init__(self, dt: float) -> None:
         self.distances: list[float] = []
@@ -62,4 +64,7 @@ class GoalMetrics:
         return [round(float(s[0]), 4), round(float(s[1]), 4), None if d is None else round(float(d), 4)]
 
     def summary(self) -> dict[str, float | None]:
-        return {"goal_distance": float(np.mean(self.distances)) if self.distances else None}
+        if not self.distances:
+            return {"goal_distance": None, "goal_tracking_exp": None}
+        d = np.asarray(self.distances)
+        return {"goal_distance": float(d.mean()), "goal_tracking_exp": float(np.exp(-(d**2) / 0.25).mean())}
