@@ -33,6 +33,12 @@ class _Strict(BaseModel):
 class PlannerSpec(_Strict):
     """Sampler and MPC-runtime settings (the knobs of docs/runtime.md)."""
 
+    kind: Literal["diffusion_mpc", "diffusion_policy"] = Field(
+        "diffusion_mpc", description="diffusion_mpc: plan joint state-action trajectories with the task's rewards "
+                                     "and constraints; diffusion_policy: the action-only baseline (rewards logged, "
+                                     "not planned; constraints not applied)")
+    policy_checkpoint: str | None = Field(None, description="diffusion_policy: its checkpoint (a path or a shipped "
+                                                            "name); None: the task's checkpoint")
     horizon: int = Field(11, ge=1, description="H: planned steps after the current one (trajectory length H+1)")
     n_candidates: int = Field(16, ge=1, description="N: candidates sampled per plan, ranked by reward")
     scheduler: Literal["ddpm", "ddim"] = "ddpm"

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from dmpc import robots
-from dmpc.apps.planner import Planner, build_planner, load_task_checkpoint
+from dmpc.apps.planner import Planner, build_planner, build_policy_planner, load_task_checkpoint
 from dmpc.apps.rollout import rollout
 from dmpc.errors import DmpcError
 from dmpc.io.files import atomic_write_bytes, atomic_write_text, disk_errors, ensure_dir
@@ -153,8 +153,9 @@ class MPCPolicy:
 class _Scores:
     """Planned and executed per-term rewards and constraint violations of a run."""
 
-    def __init__(self, objective: Any) -> None:
+    def __init__(self, objective: Any, plans_states: bool = True) -> None:
         self.objective = objective
+        self.plans_states = plans_states  # False: the plans hold no states to score (a Diffusion Policy)
         self.planned: dict[str, list[float]] = {}
         self.executed: dict[str, list[float]] = {}
         self.viol_planned: list[float] = []
@@ -170,7 +171,7 @@ class _Scores:
         self._last = result
         for name, value in getattr(result, "reward_terms", {}).items():
             self.planned.setdefault(name, []).extend(value.detach().float().cpu().tolist())
-        if self.objective.constraints is not None:
+        if self.objective.constraints is not None and self.plans_states:
             self.viol_planned.append(float(self.objective.constraints.violation(plan).max()))
 
     def executed_windows(self, rows: list[np.ndarray], layout: Any, dt: float, H: int) -> None:
@@ -225,8 +226,8 @@ class _Consistency:
     tick a plan row belongs to and the state actually observed at that tick (alive envs, while the
     plan covers the tick: row index 1..H)."""
 
-    def __init__(self, layout: Any) -> None:
-        self.layout = layout
+    def __init__(self, layout: Any, enabled: bool = True) -> None:
+        self.layout, self.enabled = layout, enabled
         self.state_cols = layout.indices("state")
         self.sq = np.zeros(len(self.state_cols))
         self.count = 0
@@ -234,7 +235,7 @@ class _Consistency:
     def tick(self, controller: MPCController, states: np.ndarray, alive: list[bool]) -> None:
         """``states`` (E, S): what the controller was given at this tick (before acting on it)."""
         plan = controller.active_plan
-        if plan is None:
+        if plan is None or not self.enabled:
             return
         i = plan.index(controller.tick - 1)  # the tick just acted on
         if not 1 <= i <= plan.horizon:
@@ -317,7 +318,7 @@ class _Run:
         self.task, self.planner = task, planner
         layout = planner.layout
         self.metrics = robot_metrics(task.spec.robot, planner.dt)
-        self.scores = _Scores(planner.objective)
+        self.scores = _Scores(planner.objective, planner.plans_states)
         self.q_cols = layout.index("q") if "q" in layout.names else []
         self.q_names = list(layout.field("q").elements or []) if self.q_cols else []
         self.q_sum, self.q_count = np.zeros(len(self.q_cols)), 0
@@ -325,7 +326,7 @@ class _Run:
         self.loop_time = 0.0
         self.stats: list[dict[str, Any]] = []
         self.steps = int(round(task.spec.run.seconds / planner.dt))
-        self.consistency = _Consistency(layout)
+        self.consistency = _Consistency(layout, enabled=planner.plans_states)
         self.overruns = 0  # realtime clock: ticks whose own work (env step + act) took longer than dt
 
     def batch(self, first: int, envs: list[Any], csv_rows: list[list[Any]],
@@ -529,6 +530,8 @@ def prepare_planner(task: Task) -> Planner:
     """Everything ``dmpc run`` checks before it steps physics: the env config, the device, the checkpoint
     (found, loads, its layout is the robot's), the planner settings against it, and the batch size."""
     check_env(task)
+    if task.spec.planner.kind == "diffusion_policy":
+        return build_policy_planner(task)
     return build_planner(task, load_task_checkpoint(task, task.spec.planner.device))
 
 

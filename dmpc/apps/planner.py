@@ -34,13 +34,17 @@ def checkpoint_path(task: Task) -> Path:
     ref = task.spec.checkpoint
     if ref is None:
         return robots.default_checkpoint(task.spec.robot)
-    p = user_path(ref, "checkpoint")
+    return _find_checkpoint(task, ref, "checkpoint")
+
+
+def _find_checkpoint(task: Task, ref: str, key: str) -> Path:
+    p = user_path(ref, key)
     candidates = [p] if p.is_absolute() else [task.base_dir / p, Path.cwd() / p, ASSETS / p]
     for c in candidates:
         files = checkpoint_paths(c)
         if files.meta.is_file() or files.weights.is_file():
             return c
-    raise DmpcError(f"checkpoint: file not found: {ref} (looked in {', '.join(str(c.parent) for c in candidates)})")
+    raise DmpcError(f"{key}: file not found: {ref} (looked in {', '.join(str(c.parent) for c in candidates)})")
 
 
 def load_task_checkpoint(task: Task, device: str | torch.device = "auto") -> LoadedCheckpoint:
@@ -86,6 +90,7 @@ class Planner:
     horizon: int
     dt: float
     device: torch.device
+    plans_states: bool = True  # False for the Diffusion Policy: its plans hold actions only
 
 
 def activation_bytes(wrapper: Any) -> int:
@@ -138,6 +143,40 @@ def check_batch_fits(task: Task, loaded: LoadedCheckpoint) -> None:
         raise DmpcError(f"planner.n_candidates: {p.n_candidates} candidates x {run.num_envs} env(s) = {batch:,} "
                         f"trajectories per plan need about {need / 2**30:.1f} GiB for the model alone; "
                         f"{loaded.wrapper.device} has {free / 2**30:.1f} GiB free")
+
+
+def build_policy_planner(task: Task) -> Planner:
+    """The Diffusion Policy baseline behind the same Planner interface (``planner.kind: diffusion_policy``).
+
+    Its checkpoint is ``planner.policy_checkpoint`` (else the task's); the task's rewards and constraints
+    are bound to the robot's layout to score what it executes; the policy neither plans with them nor
+    is projected onto the constraints.
+    """
+    from dmpc.apps.policy import PolicySampler
+
+    p = task.spec.planner
+    try:
+        dev = resolve_device(p.device)
+    except DmpcError as exc:
+        raise DmpcError(f"planner.{exc}") from None
+    ref = p.policy_checkpoint or task.spec.checkpoint
+    if ref is None:
+        raise DmpcError("planner.policy_checkpoint: diffusion_policy needs a policy checkpoint "
+                        "(dmpc train --kind policy)")
+    path = _find_checkpoint(task, ref, "planner.policy_checkpoint")
+    try:
+        loaded = load_checkpoint(path, dev)
+    except DmpcError as exc:
+        raise DmpcError(f"planner.policy_checkpoint: {exc}") from None
+    layout, dt = resolve_layout(task.spec)
+    if p.horizon != loaded.horizon:
+        raise DmpcError(f"planner.horizon: the policy was trained with H = {loaded.horizon}, the task says {p.horizon}")
+    if dev.type == "cpu" and p.cpu_threads is not None:
+        torch.set_num_threads(p.cpu_threads)
+    sampler = PolicySampler(loaded, layout, steps=p.steps if p.scheduler == "ddim" else None)
+    objective = task.build_objective(layout, loaded.horizon + 1, loaded.dt, device=str(dev))
+    return Planner(sampler=sampler, objective=objective, layout=layout, horizon=loaded.horizon,  # type: ignore[arg-type]
+                   dt=loaded.dt, device=dev, plans_states=False)
 
 
 def build_planner(task: Task, loaded: LoadedCheckpoint) -> Planner:

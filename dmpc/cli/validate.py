@@ -37,9 +37,12 @@ def _validate(args: argparse.Namespace) -> int:
         from dmpc.apps.planner import checkpoint_path, dry_run
 
         planner = prepare_planner(task)
-        means = dry_run(planner)
-        detail = f", checkpoint {checkpoint_path(task)}, one plan: " + (
-            ", ".join(f"{k} {v:.4g}" for k, v in means.items()) or "no reward terms")
+        if task.spec.planner.kind == "diffusion_policy":
+            detail = f", diffusion policy {task.spec.planner.policy_checkpoint} loaded"
+        else:
+            means = dry_run(planner)
+            detail = f", checkpoint {checkpoint_path(task)}, one plan: " + (
+                ", ".join(f"{k} {v:.4g}" for k, v in means.items()) or "no reward terms")
     else:
         from dmpc.apps.evaluate import check_env
 

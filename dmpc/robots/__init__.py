@@ -74,6 +74,7 @@ class RobotEntry:
             return of executed rows for ``dmpc finetune``.
         render: ``render(env, policy, seconds, path)`` -> the clip's path, for ``dmpc run --video``.
         field_docs: ``{field: FieldDoc(units, frame, description)}``, for ``dmpc layout``.
+        policy_obs: the state fields a Diffusion Policy baseline observes (None: every state field).
         gym_id: the gymnasium id the env is registered under.
     """
 
@@ -89,6 +90,7 @@ class RobotEntry:
     finetune_return: Ref | None = None
     render: Ref | None = None
     field_docs: Ref | None = None
+    policy_obs: tuple[str, ...] | None = None
     gym_id: str | None = None
     description: str = ""
     extra: dict[str, Any] = field(default_factory=dict)

@@ -1,6 +1,8 @@
 # The paper's defaults: H=11, D=3, K=10 DDPM steps, m=7 cached steps, refresh on command change
 # (deployment config E). A warm start fills the rows its shifted plan lacks from the prior
 # (warm_tail: prior); with warm_tail: repeat the robot stops walking at m=7 (docs/runtime.md).
+kind: diffusion_mpc
+policy_checkpoint: null
 horizon: 11
 n_candidates: 16
 scheduler: ddpm

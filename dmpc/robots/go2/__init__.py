@@ -32,6 +32,7 @@ ROBOT = RobotEntry(
     finetune_return="dmpc.robots.go2.returns:tracking_return",
     render="dmpc.robots.go2.render:render_episode",
     field_docs="dmpc.robots.go2.fields:FIELD_DOCS",
+    policy_obs=("base_ang_vel", "gravity", "command", "q", "qdot", "prev_action"),  # the 45-D proprioception
     gym_id=GYM_ID,
 )
 register_robot(ROBOT)
