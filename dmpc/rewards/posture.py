@@ -10,33 +10,19 @@ from dmpc.errors import DmpcError
 from dmpc.layout import Trajectory
 from dmpc.registry import BuildContext, register_reward
 from dmpc.rewards._checks import Constant, per_element, resolve_columns
+from dmpc.rewards.field_target import FieldTargetL2
 
 
 @register_reward("joint_posture_l2")
-class JointPostureL2:
+class JointPostureL2(FieldTargetL2):
     """Rewards joint positions near a target posture (minus the step-mean squared L2 error); returns (B,).
 
     R = -(1/H) sum_t ||q_t - q_tar||^2 over the selected elements of ``field``. ``target`` is one
-    number for every element or a list with one value per selected element.
+    number for every element or a list with one value per selected element. The same kernel as
+    ``field_target_l2``, under the name a posture task reads best with.
     """
 
     name = "joint_posture_l2"
-
-    def __init__(
-        self,
-        ctx: BuildContext,
-        *,
-        field: str = "q",
-        elements: list[str | int] | None = None,
-        target: float | list[float] = 0.0,
-    ) -> None:
-        self.x = resolve_columns(ctx, self.name, field, elements)
-        self.target = Constant(per_element(target, self.x.width, term=self.name, param="target"))
-
-    def __call__(self, traj: Trajectory) -> torch.Tensor:
-        q = self.x.read(traj)
-        err = q - self.target.like(q)
-        return -(err * err).sum(-1).mean(-1)
 
 
 @register_reward("joint_range_l2")
