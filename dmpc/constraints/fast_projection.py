@@ -158,6 +158,72 @@ class _AdmmGroup(_Group):
         return x.reshape(B, C, n)
 
 
+def _stack_rows(blocks: Sequence[RowBlock], dim: int) -> tuple | None:
+    """One row system for all blocks: (entries, A (CSR, unit interval rows, parallel rows merged), lo, hi,
+    center, radius, ball group id (-1 = interval row), p); None when there are no rows."""
+    rows, ents, vals = [], [], []
+    lo, hi, center, radius, group_id, p_of = [], [], [], [], [], []
+    offset = 0
+    n_groups = 0
+    for blk in blocks:
+        if blk.n_rows == 0:
+            continue
+        rows.append(blk.row + offset)
+        ents.append(blk.step * dim + blk.col)
+        vals.append(blk.val)
+        if blk.cone == "interval":
+            assert blk.lo is not None and blk.hi is not None
+            lo.append(blk.lo)
+            hi.append(blk.hi)
+            center.append(np.zeros(blk.n_rows))
+            radius.append(np.zeros(blk.n_rows))
+            group_id.append(np.full(blk.n_rows, -1))
+            p_of.append(np.zeros(blk.n_rows))
+        else:
+            assert blk.center is not None and blk.radius is not None and blk.ball_size > 0
+            lo.append(np.full(blk.n_rows, -np.inf))
+            hi.append(np.full(blk.n_rows, np.inf))
+            center.append(blk.center)
+            radius.append(np.repeat(blk.radius, blk.ball_size))
+            g = blk.n_rows // blk.ball_size
+            group_id.append(n_groups + np.repeat(np.arange(g), blk.ball_size))
+            p_of.append(np.full(blk.n_rows, blk.p))
+            n_groups += g
+        offset += blk.n_rows
+    if offset == 0:
+        return None
+    uniq, var = np.unique(np.concatenate(ents), return_inverse=True)
+    A = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), var)), shape=(offset, uniq.size)).tocsr()
+    A.sum_duplicates()
+    lo_a, hi_a = np.concatenate(lo), np.concatenate(hi)
+    gid = np.concatenate(group_id)
+    # unit-norm interval rows (balls are plain selections and keep their scale)
+    norms = np.sqrt(np.asarray(A.multiply(A).sum(axis=1)).ravel())
+    scale = np.where((gid < 0) & (norms > 0), norms, 1.0)
+    A = (sp.diags(1.0 / scale) @ A).tocsr()
+    merged = _merge_parallel_rows(A, lo_a / scale, hi_a / scale, np.concatenate(center), np.concatenate(radius),
+                                  gid, np.concatenate(p_of))
+    A, lo_a, hi_a, ctr_a, rad_a, gid, p_a = merged
+    return uniq, A.tocsr(), lo_a, hi_a, ctr_a, rad_a, gid, p_a
+
+
+def _components(A: sp.csr_matrix, gid: np.ndarray, n_vars: int) -> tuple[np.ndarray, np.ndarray]:
+    """(component of each entry, component of each row) of the bipartite entry-row graph; a ball's rows
+    are bound together."""
+    M = A.shape[0]
+    coo = A.tocoo()
+    edges_r = [coo.row + n_vars]
+    edges_c = [coo.col]
+    for g in np.unique(gid[gid >= 0]):
+        members = np.flatnonzero(gid == g)
+        edges_r.append(members[:-1] + n_vars)
+        edges_c.append(members[1:] + n_vars)
+    er, ec = np.concatenate(edges_r), np.concatenate(edges_c)
+    graph = sp.coo_matrix((np.ones(er.size), (er, ec)), shape=(n_vars + M, n_vars + M))
+    _, label = connected_components(graph, directed=False)
+    return label[:n_vars], label[n_vars:]
+
+
 class FastProjector:
     """Euclidean projection onto the intersection of the given row blocks, for (B, H, D) tensors."""
 
@@ -172,103 +238,47 @@ class FastProjector:
 
     # -- compilation ----------------------------------------------------------------------------
     def _compile(self, blocks: list[RowBlock]) -> None:
-        rows, ents, vals = [], [], []
-        lo, hi, center, radius, group_id, p_of = [], [], [], [], [], []
-        offset = 0
-        n_groups = 0
-        for blk in blocks:
-            if blk.n_rows == 0:
-                continue
-            rows.append(blk.row + offset)
-            ents.append(blk.step * self.dim + blk.col)
-            vals.append(blk.val)
-            if blk.cone == "interval":
-                assert blk.lo is not None and blk.hi is not None
-                lo.append(blk.lo)
-                hi.append(blk.hi)
-                center.append(np.zeros(blk.n_rows))
-                radius.append(np.zeros(blk.n_rows))
-                group_id.append(np.full(blk.n_rows, -1))
-                p_of.append(np.zeros(blk.n_rows))
-            else:
-                assert blk.center is not None and blk.radius is not None and blk.ball_size > 0
-                lo.append(np.full(blk.n_rows, -np.inf))
-                hi.append(np.full(blk.n_rows, np.inf))
-                center.append(blk.center)
-                radius.append(np.repeat(blk.radius, blk.ball_size))
-                g = blk.n_rows // blk.ball_size
-                group_id.append(n_groups + np.repeat(np.arange(g), blk.ball_size))
-                p_of.append(np.full(blk.n_rows, blk.p))
-                n_groups += g
-            offset += blk.n_rows
-        if offset == 0:
+        """Stack the blocks into one row system, split it into independent components, and give each
+        family of identical components the cheapest exact solver (clamp, chain DP, or ADMM)."""
+        stacked = _stack_rows(blocks, self.dim)
+        if stacked is None:
             return
-        M = offset
-        row = np.concatenate(rows)
-        ent = np.concatenate(ents)
-        val = np.concatenate(vals)
-        lo_a, hi_a = np.concatenate(lo), np.concatenate(hi)
-        ctr_a, rad_a = np.concatenate(center), np.concatenate(radius)
-        gid, p_a = np.concatenate(group_id), np.concatenate(p_of)
-        uniq, var = np.unique(ent, return_inverse=True)
-        V = uniq.size
-        A = sp.coo_matrix((val, (row, var)), shape=(M, V)).tocsr()
-        A.sum_duplicates()
-        # unit-norm interval rows (balls are plain selections and keep their scale)
-        norms = np.sqrt(np.asarray(A.multiply(A).sum(axis=1)).ravel())
+        uniq, A, lo_a, hi_a, ctr_a, rad_a, gid, p_a = stacked
+        var_label, row_label = _components(A, gid, uniq.size)
         interval = gid < 0
-        scale = np.where(interval & (norms > 0), norms, 1.0)
-        A = (sp.diags(1.0 / scale) @ A).tocsr()
-        lo_a, hi_a = lo_a / scale, hi_a / scale
-        A, lo_a, hi_a, ctr_a, rad_a, gid, p_a = _merge_parallel_rows(A, lo_a, hi_a, ctr_a, rad_a, gid, p_a)
-        interval = gid < 0
-        M = A.shape[0]
-        # connected components over entries and rows (ball groups bind their rows together)
-        coo = A.tocoo()
-        edges_r = [coo.row + V]
-        edges_c = [coo.col]
-        for g in np.unique(gid[gid >= 0]):
-            members = np.flatnonzero(gid == g)
-            edges_r.append(members[:-1] + V)
-            edges_c.append(members[1:] + V)
-        er, ec = np.concatenate(edges_r), np.concatenate(edges_c)
-        graph = sp.coo_matrix((np.ones(er.size), (er, ec)), shape=(V + M, V + M))
-        _, label = connected_components(graph, directed=False)
-        var_label, row_label = label[:V], label[V:]
-        A_dense_rows = A.tocsr()
         buckets: dict[tuple, list[tuple[np.ndarray, np.ndarray]]] = {}
         for lab in np.unique(row_label):
             r_idx = np.flatnonzero(row_label == lab)
             v_idx = np.flatnonzero(var_label == lab)
-            local = A_dense_rows[r_idx][:, v_idx].toarray()
-            g_local = gid[r_idx]
+            local = A[r_idx][:, v_idx].toarray()
             eq = interval[r_idx] & (lo_a[r_idx] == hi_a[r_idx])
-            key = (local.shape, local.tobytes(), eq.tobytes(), _ball_key(g_local, p_a[r_idx]))
+            key = (local.shape, local.tobytes(), eq.tobytes(), _ball_key(gid[r_idx], p_a[r_idx]))
             buckets.setdefault(key, []).append((r_idx, v_idx))
         for members in buckets.values():
-            r0, _ = members[0]
-            first_local = A_dense_rows[r0][:, members[0][1]].toarray()
-            g_local = gid[r0]
-            eq = interval[r0] & (lo_a[r0] == hi_a[r0])
-            balls = _ball_rows(g_local, p_a[r0])
+            r0, v0 = members[0]
             R = np.stack([r for r, _ in members])
             Vs = np.stack([v for _, v in members])
-            entries, lo_g, hi_g = uniq[Vs], lo_a[R], hi_a[R]
-            if balls or not self.structured:
-                self.groups.append(_AdmmGroup(entries, lo_g, hi_g, BatchedADMM(first_local, eq, balls, self.settings),
-                                              center=ctr_a[R] if balls else None, radius=rad_a[R] if balls else None))
-            elif first_local.shape[1] == 1:
-                low, high = _interval_of_rows(first_local[:, 0], lo_g, hi_g)
-                if (low > high).any():
-                    raise DmpcError("the constraint set is empty (the bounds on one entry contradict each other)")
-                self.groups.append(_ClampGroup(entries, lo_g, hi_g, lower=low, upper=high))
-            elif (chain := _chain_bounds(first_local, lo_g, hi_g)) is not None:
-                engine = ChainEngine(*chain)
-                if engine.empty:
-                    raise DmpcError("the constraint set is empty (no sequence meets the step and entry bounds)")
-                self.groups.append(_ChainGroup(entries, lo_g, hi_g, engine=engine))
-            else:
-                self.groups.append(_AdmmGroup(entries, lo_g, hi_g, BatchedADMM(first_local, eq, (), self.settings)))
+            eq = interval[r0] & (lo_a[r0] == hi_a[r0])
+            self.groups.append(self._group(A[r0][:, v0].toarray(), eq, _ball_rows(gid[r0], p_a[r0]),
+                                           uniq[Vs], lo_a[R], hi_a[R], ctr_a[R], rad_a[R]))
+
+    def _group(self, local: np.ndarray, eq: np.ndarray, balls: tuple, entries: np.ndarray, lo_g: np.ndarray,
+               hi_g: np.ndarray, ctr_g: np.ndarray, rad_g: np.ndarray) -> _Group:
+        """The solver for a family of components that share the local row matrix ``local``."""
+        if balls or not self.structured:
+            return _AdmmGroup(entries, lo_g, hi_g, BatchedADMM(local, eq, balls, self.settings),
+                              center=ctr_g if balls else None, radius=rad_g if balls else None)
+        if local.shape[1] == 1:
+            low, high = _interval_of_rows(local[:, 0], lo_g, hi_g)
+            if (low > high).any():
+                raise DmpcError("the constraint set is empty (the bounds on one entry contradict each other)")
+            return _ClampGroup(entries, lo_g, hi_g, lower=low, upper=high)
+        if (chain := _chain_bounds(local, lo_g, hi_g)) is not None:
+            engine = ChainEngine(*chain)
+            if engine.empty:
+                raise DmpcError("the constraint set is empty (no sequence meets the step and entry bounds)")
+            return _ChainGroup(entries, lo_g, hi_g, engine=engine)
+        return _AdmmGroup(entries, lo_g, hi_g, BatchedADMM(local, eq, (), self.settings))
 
     # -- projection -----------------------------------------------------------------------------
     def project(self, tau: torch.Tensor) -> torch.Tensor:
