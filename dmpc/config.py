@@ -6,8 +6,12 @@ A task file's defaults list may pull snippets from four places, searched in this
 2. the folder above it (a repo's ``rewards/`` and ``constraints/`` groups:
    ``- /rewards@rewards.energy: energy``),
 3. the current working directory,
-4. configs packaged inside dmpc (``pkg://dmpc.conf``: ``base``, ``planner/*``, ``robot/*``), so an
-   installed dmpc composes tasks written anywhere.
+4. configs packaged inside dmpc (``pkg://dmpc.conf``: ``base``, ``planner/*``, the ``rewards/*`` and
+   ``constraints/*`` snippets), and the packaged tasks (``pkg://dmpc.conf/tasks``: ``- walk``), so
+   a task written in any folder composes the shipped ones. The repository's ``tasks/``,
+   ``rewards/`` and ``constraints/`` are links to those packaged folders.
+
+A packaged task can also be named without a path: ``dmpc run walk``.
 
 ``key=value`` overrides follow Hydra's grammar (``+key=value`` adds a key, ``~key`` deletes one).
 """
@@ -22,6 +26,9 @@ from typing import Any
 from dmpc.errors import DmpcError
 
 PACKAGE_SEARCHPATH = "pkg://dmpc.conf"
+PACKAGE_TASKS = "pkg://dmpc.conf/tasks"
+PACKAGE_DIR = Path(__file__).resolve().parent / "conf"
+PACKAGE_TASK_DIR = PACKAGE_DIR / "tasks"
 
 
 def search_path(task_file: Path) -> list[str]:
@@ -34,6 +41,7 @@ def search_path(task_file: Path) -> list[str]:
         if uri not in seen:
             seen.append(uri)
     seen.append(PACKAGE_SEARCHPATH)
+    seen.append(PACKAGE_TASKS)
     return seen
 
 
@@ -41,13 +49,42 @@ def searchpath_override(task_file: Path) -> str:
     return "hydra.searchpath=[" + ",".join(search_path(task_file)) + "]"
 
 
+def packaged_tasks() -> list[str]:
+    """The names of the tasks shipped inside dmpc (``dmpc run walk`` runs ``dmpc/conf/tasks/walk.yaml``)."""
+    return sorted(p.stem for p in PACKAGE_TASK_DIR.glob("*.yaml"))
+
+
 def check_task_file(task_file: str | Path) -> Path:
+    """The task file to compose: a path to a .yaml file, or the bare name of a packaged task."""
     path = Path(task_file)
     if path.suffix not in (".yaml", ".yml"):
-        raise DmpcError(f"task file must be a .yaml file: {task_file}")
+        packaged = PACKAGE_TASK_DIR / f"{path.name}.yaml"
+        if path.name == str(task_file) and packaged.is_file() and not path.exists():
+            return packaged.resolve()
+        raise DmpcError(f"task file must be a .yaml file or a packaged task name "
+                        f"({', '.join(packaged_tasks())}): {task_file}")
     if not path.is_file():
         raise DmpcError(f"task file not found: {task_file}")
     return path.resolve()
+
+
+def _searched(task_file: Path) -> str:
+    """The folders a defaults entry was looked for in, for the error of a missing one."""
+    folders = [p.removeprefix("file://") for p in search_path(task_file)]
+    folders = [str(PACKAGE_DIR) if f == PACKAGE_SEARCHPATH else str(PACKAGE_TASK_DIR) if f == PACKAGE_TASKS else f
+               for f in folders]
+    return "searched: " + ", ".join(folders)
+
+
+def _choices(message: str, task_file: Path) -> str:
+    """``; rewards/ has: a, b, c`` for a missing ``rewards/x``, listing every searched folder's snippets."""
+    found = re.search(r"Could not (?:find|load) '([^']+)'", message)
+    if not found or "/" not in found.group(1):
+        return ""
+    group = found.group(1).rsplit("/", 1)[0].lstrip("/")
+    folders = [Path(p.removeprefix("file://")) for p in search_path(task_file) if p.startswith("file://")]
+    names = sorted({f.stem for d in [*folders, PACKAGE_DIR] for f in (d / group).glob("*.yaml")})
+    return f"; {group}/ has: {', '.join(names)}" if names else ""
 
 
 # -- security: a task file configures dmpc, never Hydra -------------------------------------------
@@ -220,7 +257,10 @@ def compose_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] =
                         f"{path.name}: defaults nest too deep (a cycle?)") from None
     except Exception as exc:  # Hydra/OmegaConf raise many types; all mean "bad task or override"
         located = yaml_message(exc)
-        raise DmpcError(located or f"{path.name}: {_with_hint(hydra_message(exc), exc)}") from None
+        message = hydra_message(exc)
+        if "Could not find" in message or "Could not load" in message:
+            message = f"{message} ({_searched(path)}{_choices(message, path)})"
+        raise DmpcError(located or f"{path.name}: {_with_hint(message, exc)}") from None
     finally:
         GlobalHydra.instance().clear()
     assert isinstance(raw, dict)

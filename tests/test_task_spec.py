@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from dmpc.config import compose_task
+from dmpc.config import PACKAGE_DIR, compose_task, packaged_tasks
 from dmpc.errors import DmpcError
 from dmpc.task import load_task, resolve_layout
 
@@ -120,6 +120,33 @@ def test_task_outside_the_repo_uses_packaged_base(tmp_path: Path) -> None:
     task = load_task(tmp_path / "tasks" / "t.yaml")
     assert task.spec.rewards["mine"].weight == 0.1
     assert task.spec.planner.horizon == 11  # from the packaged base
+
+
+def test_task_anywhere_composes_packaged_tasks_and_snippets(tmp_path: Path) -> None:
+    """A task in any folder extends a shipped task and pulls shipped reward / constraint snippets."""
+    (tmp_path / "mine.yaml").write_text(
+        "defaults:\n  - energy\n  - /rewards@rewards.jv: joint_vel\n"
+        "  - /constraints@constraints.rate: action_rate\n  - _self_\nname: mine\n")
+    task = load_task(tmp_path / "mine.yaml")
+    assert set(task.spec.rewards) == {"tracking", "energy", "jv"}
+    assert set(task.spec.constraints) == {"joint_limits", "rate"}
+
+
+def test_packaged_task_by_name_and_the_repo_links() -> None:
+    assert compose_task("walk")["name"] == "walk"
+    assert "walk" in packaged_tasks() and "energy" in packaged_tasks()
+    repo = Path(__file__).resolve().parent.parent
+    for folder in ("tasks", "rewards", "constraints"):  # the repo's folders are the packaged ones
+        assert (repo / folder).resolve() == (repo / "dmpc" / "conf" / folder).resolve()
+    with pytest.raises(DmpcError, match=r"packaged task name \(balance, .*walk\): walkk"):
+        compose_task("walkk")
+
+
+def test_missing_snippet_lists_folders_searched_and_choices(tmp_path: Path) -> None:
+    (tmp_path / "t.yaml").write_text("defaults:\n  - base\n  - /rewards@rewards.x: joint_velx\n  - _self_\n")
+    msg = _err(tmp_path / "t.yaml")
+    assert f"searched: {tmp_path}" in msg and str(PACKAGE_DIR) in msg
+    assert "rewards/ has: " in msg and "joint_vel," in msg
 
 
 def test_weight_schedule_is_piecewise_constant(repo: Path) -> None:

@@ -116,7 +116,7 @@ class FinetuneConfig(Settings):
 
     checkpoint: str | None = Field(None, description="the prior (a diffusion checkpoint); with from_scratch "
                                                      "only its model spec and scheduler are used")
-    task: str = Field("tasks/walk.yaml", description="task YAML: rewards, constraints, planner, env")
+    task: str = Field("walk", description="task YAML, a path or a packaged task name")
     overrides: list[str] = Field(default_factory=list, description="Hydra overrides of the task (key=value)")
     out: str = Field("runs/finetune", description="output folder (state, checkpoint, returns.json/png)")
     iterations: int = Field(10, ge=1, description="rollout + training iterations in total (resume continues)")
