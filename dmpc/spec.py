@@ -95,6 +95,9 @@ class RunSpec(_Strict):
     num_envs: int = Field(1, ge=1, description="parallel envs planned in one batch")
     output_dir: str | None = None
     video: bool = False
+    video_quality: Literal["fast", "high"] = Field(
+        "fast", description="fast: 320x240 at 25 frames/s, light shadows (about 5 s per s of clip on 2 CPU cores, "
+                            "planner included); high: 640x480 at 50 frames/s, the model's full visuals (about 6x that)")
     live: bool = True
     weight_schedule: dict[str, list[tuple[float, float]]] = Field(
         default_factory=dict,

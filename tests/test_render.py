@@ -100,6 +100,20 @@ def test_frame_grabber_grows_the_offscreen_buffer_and_names_cameras() -> None:
         render.FrameGrabber(model, 32, 24, camera="top")
 
 
+def test_fast_quality_renders_the_scene_and_leaves_the_model_as_it_was() -> None:
+    _backend_or_skip()
+    model = mujoco.MjModel.from_xml_string(XML)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    kept = (int(model.vis.quality.shadowsize), int(model.vis.quality.offsamples))
+    with render.FrameGrabber(model, 96, 72) as full, render.FrameGrabber(model, 96, 72, quality="fast") as fast:
+        a, b = full(data), fast(data)
+    assert (int(model.vis.quality.shadowsize), int(model.vis.quality.offsamples)) == kept
+    assert red_fraction(b) > 0.02 and abs(red_fraction(a) - red_fraction(b)) < 0.02  # the same cube, in view
+    with pytest.raises(DmpcError, match=r"render quality: 'ultra' is not one of \['fast', 'high'\]"):
+        render.FrameGrabber(model, 32, 24, quality="ultra")
+
+
 @pytest.mark.parametrize("suffix", [".mp4", ".gif"])
 def test_render_episode_writes_a_video(tmp_path: Path, suffix: str) -> None:
     _backend_or_skip()

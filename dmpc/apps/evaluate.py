@@ -563,6 +563,16 @@ def run_one(task: Task, out: Path, overrides: list[str] | None = None, *,
     return summary
 
 
+# The clip re-runs the first episode with the planner and renders it. Measured on the shared 2-core CPU
+# (EGL on llvmpipe, load ~7), `dmpc run walk run.seconds=2`: 13.5 s without video, +10 s with
+# "fast" (320x240, 25 frames/s, small shadow map, no reflection or MSAA), +62 s with "high"
+# (640x480, 50 frames/s, the model's own visuals): high / fast = 6.2. Per frame alone: 47 ms vs 266 ms.
+VIDEO_PRESETS: dict[str, dict[str, Any]] = {
+    "fast": {"fps": 25.0, "width": 320, "height": 240, "quality": "fast"},
+    "high": {"fps": 50.0, "width": 640, "height": 480, "quality": "high"},
+}
+
+
 def render_video(task: Task, planner: Planner, path: Path, seconds: float = 10.0) -> Path:
     """A clip of the first episode (at most ``seconds``) through the robot's ``render``; returns its path."""
     render = robots.piece(task.spec.robot, "render", "dmpc run --video")
@@ -576,7 +586,8 @@ def render_video(task: Task, planner: Planner, path: Path, seconds: float = 10.0
 
     env = robots.make(task.spec.robot, task.spec.env)
     try:
-        result = render(env, policy, min(task.spec.run.seconds, seconds), path)
+        preset = VIDEO_PRESETS[task.spec.run.video_quality]
+        result = render(env, policy, min(task.spec.run.seconds, seconds), path, **preset)
     finally:
         controller.close()
         env.close()

@@ -72,7 +72,8 @@ class RobotEntry:
         metrics: ``metrics(dt)`` -> the summary measures and ``steps.csv`` columns of ``dmpc run``.
         finetune_return: ``finetune_return(config)`` -> ``(rows (R, W), layout) -> (R,)`` per-step
             return of executed rows for ``dmpc finetune``.
-        render: ``render(env, policy, seconds, path)`` -> the clip's path, for ``dmpc run --video``.
+        render: ``render(env, policy, seconds, path, *, fps, width, height, quality)`` -> the clip's path,
+            for ``dmpc run --video`` (``quality``: "fast" or "high", ``run.video_quality``).
         field_docs: ``{field: FieldDoc(units, frame, description)}``, for ``dmpc layout``.
         policy_obs: the state fields a Diffusion Policy baseline observes (None: every state field).
         gym_id: the gymnasium id the env is registered under.

@@ -128,23 +128,54 @@ class TrackingCamera:
     heading: bool = False
 
 
+@dataclass(frozen=True)
+class RenderQuality:
+    """What a frame costs on a CPU renderer: shadow map size, reflections, multisampling."""
+
+    shadow_size: int
+    reflection: bool
+    samples: int
+
+
+# Measured at 320x240 on the shared 2-core CPU (EGL on llvmpipe), per frame: the model's own
+# settings (shadow map 4096, reflections, 4x MSAA) 266 ms; shadows 1024, no reflection, no MSAA
+# 47 ms; no shadows either 16 ms. The frame size barely matters; the shadow map does.
+QUALITIES = {
+    "fast": RenderQuality(shadow_size=1024, reflection=False, samples=0),
+    "high": RenderQuality(shadow_size=4096, reflection=True, samples=4),
+}
+
+
 class FrameGrabber:
     """Renders (H, W, 3) uint8 frames of ``model`` for any ``data``, camera tracking a body.
 
     ``camera`` is a :class:`TrackingCamera` (default: follow ``trunk``, or the world origin when the
-    model has no such body) or the name of a camera defined in the model.
+    model has no such body) or the name of a camera defined in the model. ``quality`` is a key of
+    :data:`QUALITIES` ("fast": small shadow map, no reflection or MSAA, ~6x cheaper on a CPU), or
+    None for the model's own visual settings.
     """
 
     def __init__(self, model: mujoco.MjModel, width: int = 640, height: int = 480, *,
-                 camera: TrackingCamera | str | None = None) -> None:
+                 camera: TrackingCamera | str | None = None, quality: str | None = None) -> None:
         if width < 1 or height < 1:
             raise DmpcError(f"render size: width and height must be positive, got {width}x{height}")
+        if quality is not None and quality not in QUALITIES:
+            raise DmpcError(f"render quality: '{quality}' is not one of {sorted(QUALITIES)}")
         check_backend()
         self.model = model
         vis = model.vis.global_
         vis.offwidth, vis.offheight = max(int(vis.offwidth), width), max(int(vis.offheight), height)
         self.width, self.height = int(width), int(height)
-        self._renderer = mujoco.Renderer(model, self.height, self.width)
+        preset = QUALITIES[quality] if quality is not None else None
+        kept = (int(model.vis.quality.shadowsize), int(model.vis.quality.offsamples))
+        if preset is not None:  # read when the GL context is made, then restored
+            model.vis.quality.shadowsize, model.vis.quality.offsamples = preset.shadow_size, preset.samples
+        try:
+            self._renderer = mujoco.Renderer(model, self.height, self.width)
+        finally:
+            model.vis.quality.shadowsize, model.vis.quality.offsamples = kept
+        if preset is not None and not preset.reflection:
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         self._named: int | None = None
         self.camera = camera if camera is not None else TrackingCamera()
         if isinstance(self.camera, str):
@@ -250,6 +281,7 @@ def render_episode(
     reset_options: Mapping[str, Any] | None = None,
     camera: TrackingCamera | str | None = None,
     reset: bool = True,
+    quality: str | None = None,
 ) -> RenderResult:
     """Roll ``policy(obs, info) -> action`` in ``env`` for ``seconds`` and write a video to ``path``.
 
@@ -273,7 +305,8 @@ def render_episode(
     model, data = _physics(env)  # reset may rebuild them
     terminated = False
     n = 0
-    with FrameGrabber(model, width, height, camera=camera) as grab, VideoWriter(path, fps=fps) as video:
+    with FrameGrabber(model, width, height, camera=camera, quality=quality) as grab, \
+            VideoWriter(path, fps=fps) as video:
         video.append(grab(data))
         t = 0.0
         for n in range(1, steps + 1):  # noqa: B007
