@@ -10,7 +10,7 @@ import torch
 from conftest import run_cli
 
 from dmpc.apps.collect import collect
-from dmpc.apps.policy import PolicyConfig, PolicySampler, obs_fields, train_policy
+from dmpc.apps.policy import PolicySampler, obs_fields
 from dmpc.io.checkpoint import load_checkpoint
 from dmpc.robots.go2.constants import layout as go2_layout
 
@@ -22,9 +22,18 @@ def tiny_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("policy")
     data = root / "go2.h5"
     collect(data, episodes=2, seconds=1.5, workers=1, seed=0, progress=False)
-    result = train_policy(PolicyConfig(dataset=str(data), out=str(root / "ckpt"), steps=30, batch_size=32,
-                                       warmup_steps=2, model_kwargs=TINY, progress=False, device="cpu"))
-    return result.path
+    res = run_cli("train-policy", "--dataset", str(data), "--out", str(root / "ckpt"), "--steps", "30",
+                  "--batch-size", "32", "--warmup-steps", "2", "--model-kwargs", json.dumps(TINY), "--no-progress",
+                  "--device", "cpu")
+    assert res.returncode == 0, res.stderr
+    assert f"checkpoint: {root / 'ckpt'} (30 steps, validation loss " in res.stdout
+    return root / "ckpt"
+
+
+def test_train_policy_refuses_an_existing_checkpoint(tiny_policy: Path) -> None:
+    data = tiny_policy.parent / "go2.h5"
+    res = run_cli("train-policy", "--dataset", str(data), "--out", str(tiny_policy), "--steps", "1")
+    assert res.returncode == 2 and "already holds a checkpoint" in res.stderr and len(res.stderr.splitlines()) == 1
 
 
 def test_the_go2_policy_observes_its_45_proprioceptive_columns() -> None:

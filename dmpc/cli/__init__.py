@@ -29,6 +29,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("dmpc.cli.collect", "run the demonstrator and write episodes to a dataset (resumable)"),
     "train": ("dmpc.cli.train", "train the diffusion prior on a dataset (x0 loss, EMA, resumable)"),
     "train-reward": ("dmpc.cli.train_reward", "train a neural reward model f(tau_k, k) on a dataset label"),
+    "train-policy": ("dmpc.cli.train_policy", "train the Diffusion Policy baseline (actions given the observation) "
+                                              "on a dataset"),
     "finetune": ("dmpc.cli.finetune", "finetune the prior by reward-weighted denoising on its own rollouts"),
 }
 _REGISTERED: dict[str, tuple[ArgsBuilder, Handler]] = {}
