@@ -42,11 +42,11 @@ import numpy as np
 import torch
 
 from dmpc import robots
-from dmpc.closed_loop import run_episodes
+from dmpc.apps.evaluate import run_episodes
+from dmpc.apps.planner import Planner, build_planner, load_task_checkpoint
 from dmpc.layout import Trajectory
 from dmpc.mpc.plan_buffer import shift_trajectory
 from dmpc.mpc.runtime import MPCController
-from dmpc.planner import Planner, build_planner, load_task_checkpoint
 from dmpc.task import load_task
 
 CASES: dict[str, tuple[str, str]] = {  # case -> (task file, reward key of its state term)

@@ -252,14 +252,16 @@ class DiffusionSampler:
             problems = gradient_problems(self.reward, Trajectory(self.wrapper.unnormalize(x), self.layout, self.dt))
         except RewardShapeError:  # a reward built for one batch size (E x N): checked when it first guides
             return
+        except Exception:  # noqa: BLE001 - a term that raises fails the plans it is in, not the build
+            return
         if not problems:
             return
         name, why = next(iter(problems.items()))
         key = "reward" if name == "total" else f"rewards.{name}"
         more = f" (and {len(problems) - 1} more term(s))" if len(problems) > 1 else ""
         if self.guidance and self.guidance_scale > 0.0:
-            raise DmpcError(f"{key}: {why}, so guidance cannot follow it{more}; make it differentiable "
-                            f"or set planner.guidance=false (ranking only)")
+            raise DmpcError(f"{key}: gives guidance no gradient: it {why}, so guidance cannot follow it{more}; "
+                            f"make it differentiable, or set planner.guidance=false (ranking only)")
         print(f"warning: {key}: {why}{more}; fine for ranking (guidance is off), but guidance could not "
               f"follow it", file=sys.stderr)
 

@@ -1,4 +1,4 @@
-"""Tests of dmpc.checkpoint: bit-exact round trips, the JSON record, refusals, layout checks."""
+"""Tests of dmpc.io.checkpoint: bit-exact round trips, the JSON record, refusals, layout checks."""
 
 from __future__ import annotations
 
@@ -12,9 +12,11 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-import dmpc.checkpoint as ckpt_mod
-import dmpc.train as train_mod
-from dmpc.checkpoint import (
+import dmpc.apps.train as train_mod
+import dmpc.io.checkpoint as ckpt_mod
+from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, MLPDenoiser, Normalizer
+from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import (
     CheckpointMeta,
     check_layout,
     checkpoint_paths,
@@ -22,22 +24,12 @@ from dmpc.checkpoint import (
     read_metadata,
     save_checkpoint,
 )
-from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, MLPDenoiser, Normalizer
-from dmpc.errors import DmpcError
 from dmpc.layout import Field, Layout
 from dmpc.models import build_model
 
 LAYOUT = Layout((Field("pos", 2, "state", ("x", "y")), Field("vel", 2), Field("act", 1, "action")))
 H = 7  # model sees H + 1 = 8 steps
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():  # noqa: ANN202
-    """Tiny models run fastest (and most reproducibly) on one CPU thread, above all on a busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def _wrapper(seed: int = 0) -> tuple[DenoiserWrapper, torch.nn.Module]:

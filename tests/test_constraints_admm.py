@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -12,6 +10,7 @@ import torch
 import dmpc.constraints as C
 from dmpc.constraints.admm import AdmmSettings, BallRows, BatchedADMM
 from dmpc.constraints.cones import ball_norm, project_ball
+from dmpc.errors import NonFiniteError
 from dmpc.layout import Field, Layout
 from dmpc.registry import BuildContext
 
@@ -21,13 +20,6 @@ F64 = torch.float64
 pytestmark = [pytest.mark.filterwarnings("ignore:The problem includes expressions:UserWarning"),
               pytest.mark.filterwarnings("ignore:Solution may be inaccurate:UserWarning")]
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def reference(A: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -135,9 +127,9 @@ def test_non_finite_input_is_refused() -> None:
     s = C.polytope(CTX, field="q", A=[[1.0] * 12], b=[1.0])
     y = torch.zeros(2, 12, 15, dtype=F64)
     y[1, 3, 0] = float("nan")
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(NonFiniteError, match="NaN"):
         s.project(y)
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(NonFiniteError, match="NaN"):
         s.project_cvxpy(y)
 
 

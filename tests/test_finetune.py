@@ -13,10 +13,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from dmpc import finetune as ft
-from dmpc.checkpoint import load_checkpoint
-from dmpc.errors import DmpcError
-from dmpc.finetune import (
+from dmpc.apps import finetune as ft
+from dmpc.apps.finetune import (
     STATE_FILE,
     FinetuneConfig,
     ReplayBuffer,
@@ -25,8 +23,10 @@ from dmpc.finetune import (
     finetune,
     reward_weights,
 )
+from dmpc.apps.train import TrainConfig, train_on_windows
+from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import load_checkpoint
 from dmpc.layout import Field, Layout
-from dmpc.train import TrainConfig, train_on_windows
 
 H = 4
 K = 3
@@ -36,13 +36,6 @@ PLANNER = [f"planner.horizon={H}", "planner.replan_margin=1", f"planner.steps={K
            "planner.n_candidates=2"]
 TINY_MLP = {"hidden": 32, "depth": 1, "emb_dim": 8}
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():  # noqa: ANN202
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 # -- the weights -----------------------------------------------------------------------------
@@ -96,7 +89,9 @@ LAYOUT = Layout((Field("base_lin_vel", 3), Field("base_ang_vel", 3), Field("comm
 
 
 def test_realized_returns_hand_computed() -> None:
-    spec = ReturnSpec(lin=1.0, yaw=0.5, alive=0.2, sigma=0.25, fall_penalty=1.0, fall_window=1)
+    from dmpc.robots.go2.returns import TrackingReturn
+
+    spec = ReturnSpec(TrackingReturn(lin=1.0, yaw=0.5, alive=0.2, sigma=0.25), fall_penalty=1.0, fall_window=1)
     rows = torch.zeros((6, LAYOUT.dim))
     rows[:, 6] = 0.5  # command vx = 0.5
     rows[:, 0] = torch.tensor([0.5, 0.5, 0.0, 0.0, 0.5, 0.5])  # vx: on, on, off, off | second segment: on, on
@@ -188,7 +183,7 @@ def test_one_iteration_changes_the_weights_and_writes_state(prior: Path, tmp_pat
 def test_resume_after_an_interrupt_continues_the_saved_iteration(prior: Path, tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     full = finetune(_cfg(prior, tmp_path / "full", iterations=2))
-    real = ft.rollout
+    real = ft.rollout_planner
     calls = {"n": 0}
 
     def interrupted(*args: Any, **kwargs: Any) -> Any:
@@ -197,10 +192,10 @@ def test_resume_after_an_interrupt_continues_the_saved_iteration(prior: Path, tm
             raise KeyboardInterrupt  # killed during the second iteration's rollout
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(ft, "rollout", interrupted)
+    monkeypatch.setattr(ft, "rollout_planner", interrupted)
     with pytest.raises(KeyboardInterrupt):
         finetune(_cfg(prior, tmp_path / "cut", iterations=2))
-    monkeypatch.setattr(ft, "rollout", real)
+    monkeypatch.setattr(ft, "rollout_planner", real)
     saved = json.loads((tmp_path / "cut" / "returns.json").read_text())
     assert [h["iteration"] for h in saved] == [1]  # the first iteration survived, the second is lost
     with pytest.raises(DmpcError, match="resume: the config differs .* lr"):
@@ -214,7 +209,7 @@ def test_resume_after_an_interrupt_continues_the_saved_iteration(prior: Path, tm
 
 
 def test_layout_mismatch_refused(tmp_path: Path) -> None:
-    from dmpc.toy import point_mass_layout
+    from dmpc.robots.point_mass import point_mass_layout
 
     out = tmp_path / "pm"
     windows = torch.randn(40, H + 1, 6)
@@ -240,26 +235,27 @@ def test_from_scratch_fits_the_normalizer_from_the_first_rollouts(tmp_path: Path
 
 
 def test_cli_refusals_exit_2_one_line() -> None:
-    import subprocess
-    import sys
+    from conftest import run_cli
 
     cases = [(("finetune", "--checkpoint", "c", "--temperature", "0"), "temperature"),
              (("finetune", "--checkpoint", "c", "--top-k", "200", "--batch-size", "100"), "top_k: 200 exceeds"),
              (("train-reward", "--dataset", "x.h5", "--label", "height"), "unknown label 'height'")]
     for args, match in cases:
-        out = subprocess.run([sys.executable, "-m", "dmpc", *args], capture_output=True, text=True, timeout=120)
+        out = run_cli(*args)
         assert out.returncode == 2, (args, out.stderr)
         assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr, out.stderr
         assert match in out.stderr and out.stderr.startswith(f"dmpc {args[0]}: error: "), out.stderr
 
 
 def test_out_of_range_windows_are_left_out() -> None:
+    from dmpc.apps.finetune import windows_in_range
     from dmpc.diffusion.normalizer import Normalizer
-    from dmpc.finetune import WindowSet, windows_in_range
+    from dmpc.io.windows import WindowSet
 
     rows = torch.zeros((6, 2))
     rows[3, 1] = 5.0  # 50 scales away in column 1 (scale 0.1)
-    ws = WindowSet(rows, torch.tensor([0, 1, 2, 3, 4]), torch.zeros(5, dtype=torch.bool), torch.arange(5.0), 2)
+    ws = WindowSet(rows, torch.tensor([0, 1, 2, 3, 4]), 2, returns=torch.arange(5.0),
+                   fell=torch.zeros(5, dtype=torch.bool))
     norm = Normalizer(torch.zeros(2), torch.tensor([1.0, 0.1]))
     kept = windows_in_range(ws, norm, 20.0)
     assert kept.starts.tolist() == [0, 1, 4] and kept.returns.tolist() == [0.0, 1.0, 4.0]  # 2, 3 hold row 3
@@ -275,8 +271,9 @@ def test_several_datasets_share_the_dataset_part_of_each_minibatch(prior: Path, 
 
     def fake_windows(path: str, length: int, *_: Any) -> ft.WindowSet:
         rows = torch.full((30, dim), marks[path])
-        return ft.WindowSet(rows, torch.arange(30 - length + 1), torch.zeros(30 - length + 1, dtype=torch.bool),
-                            torch.zeros(30 - length + 1), length)
+        n = 30 - length + 1
+        return ft.WindowSet(rows, torch.arange(n), length, returns=torch.zeros(n),
+                            fell=torch.zeros(n, dtype=torch.bool))
 
     seen: list[torch.Tensor] = []
     real_loss = ft.x0_loss

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from dmpc.errors import DmpcError
+from dmpc.io.video import VideoWriter, write_video
 from dmpc.robots.go2 import render
-from dmpc.video import VideoWriter, write_video
 
 XML = """
 <mujoco>
@@ -100,6 +100,20 @@ def test_frame_grabber_grows_the_offscreen_buffer_and_names_cameras() -> None:
         render.FrameGrabber(model, 32, 24, camera="top")
 
 
+def test_fast_quality_renders_the_scene_and_leaves_the_model_as_it_was() -> None:
+    _backend_or_skip()
+    model = mujoco.MjModel.from_xml_string(XML)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    kept = (int(model.vis.quality.shadowsize), int(model.vis.quality.offsamples))
+    with render.FrameGrabber(model, 96, 72) as full, render.FrameGrabber(model, 96, 72, quality="fast") as fast:
+        a, b = full(data), fast(data)
+    assert (int(model.vis.quality.shadowsize), int(model.vis.quality.offsamples)) == kept
+    assert red_fraction(b) > 0.02 and abs(red_fraction(a) - red_fraction(b)) < 0.02  # the same cube, in view
+    with pytest.raises(DmpcError, match=r"render quality: 'ultra' is not one of \['fast', 'high'\]"):
+        render.FrameGrabber(model, 32, 24, quality="ultra")
+
+
 @pytest.mark.parametrize("suffix", [".mp4", ".gif"])
 def test_render_episode_writes_a_video(tmp_path: Path, suffix: str) -> None:
     _backend_or_skip()
@@ -146,9 +160,9 @@ def test_video_formats(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     with VideoWriter(tmp_path / "b.mp4") as video, pytest.raises(DmpcError, match="size 10x10 differs"):
         video.append(frames[0])
         video.append(np.zeros((10, 10, 3), np.uint8))
-    import dmpc.video
+    import dmpc.io.video
 
-    monkeypatch.setattr(dmpc.video, "ffmpeg_available", lambda: False)
+    monkeypatch.setattr(dmpc.io.video, "ffmpeg_available", lambda: False)
     with pytest.warns(RuntimeWarning, match="no ffmpeg"):
         out = write_video(tmp_path / "c.mp4", frames, fps=10)
     assert out == tmp_path / "c.gif" and out.exists() and not (tmp_path / "c.mp4").exists()

@@ -1,4 +1,4 @@
-"""Tests of dmpc.train: config validation, a tiny run that learns, resumption after a kill."""
+"""Tests of dmpc.apps.train: config validation, a tiny run that learns, resumption after a kill."""
 
 from __future__ import annotations
 
@@ -12,11 +12,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from dmpc import train as train_mod
-from dmpc.checkpoint import load_checkpoint
-from dmpc.errors import DmpcError
-from dmpc.layout import Field, Layout
-from dmpc.train import (
+from dmpc.apps import train as train_mod
+from dmpc.apps.train import (
     STATE_FILE,
     TrainConfig,
     learning_rate,
@@ -25,19 +22,14 @@ from dmpc.train import (
     train,
     train_on_windows,
 )
+from dmpc.errors import DmpcError
+from dmpc.io.checkpoint import load_checkpoint
+from dmpc.layout import Field, Layout
 
 LAYOUT = Layout((Field("pos", 2), Field("vel", 2), Field("act", 1, "action")))
 H = 7
 TINY_UNET = {"channels": 8, "channel_mults": [1, 2], "groups": 4, "emb_dim": 8}
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():  # noqa: ANN202
-    """Tiny models run fastest (and most reproducibly) on one CPU thread, above all on a busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def sinusoid_windows(n_episodes: int = 24, length: int = 40, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -165,6 +157,39 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path: Path) -> None:
     assert resumed.history == full.history
 
 
+def test_ctrl_c_saves_the_step_it_stopped_at_and_resume_matches(tmp_path: Path) -> None:
+    """SIGINT at step 7 (save_every 20): the run saves step 7 on its way out; resuming reaches the same weights."""
+    import os
+    import signal
+
+    windows, ids = sinusoid_windows(12)
+    full = train_on_windows(windows, LAYOUT, _cfg(tmp_path / "full"), episode_ids=ids)
+
+    def interrupt(step: int, loss: float) -> None:
+        if step == 7:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt, match="interrupted at step 7"):
+        train_on_windows(windows, LAYOUT, _cfg(tmp_path / "cut"), episode_ids=ids, callback=interrupt)
+    assert load_checkpoint(tmp_path / "cut", "cpu").step == 7
+    resumed = train_on_windows(windows, LAYOUT, _cfg(tmp_path / "cut", resume=True), episode_ids=ids)
+    for a, b in zip(full.wrapper.model.state_dict().values(), resumed.wrapper.model.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)
+
+
+def test_a_flipped_byte_in_the_state_file_is_refused_on_resume(tmp_path: Path) -> None:
+    windows, ids = sinusoid_windows(12)
+    with pytest.raises(_Kill):
+        train_on_windows(windows, LAYOUT, _cfg(tmp_path / "r"), episode_ids=ids, callback=_kill_at(25))
+    path = tmp_path / "r" / STATE_FILE
+    blob = bytearray(path.read_bytes())
+    blob[-40:-36] = bytes(b ^ 0xFF for b in blob[-40:-36])  # inside the last tensor's data
+    path.write_bytes(bytes(blob))
+    with pytest.raises(DmpcError, match="do not match the sha256"):
+        train_on_windows(windows, LAYOUT, _cfg(tmp_path / "r", resume=True), episode_ids=ids)
+
+
 def test_resume_restores_saved_weights_and_optimizer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     windows, ids = sinusoid_windows(12)
     with pytest.raises(_Kill):
@@ -242,7 +267,7 @@ def test_other_architectures_train(tmp_path: Path) -> None:
 
 
 def _write_dataset(path: Path, n_episodes: int = 6, length: int = 30, dt: float | None = 0.1) -> None:
-    from dmpc.data.dataset import DatasetWriter, Episode
+    from dmpc.io.dataset import DatasetWriter, Episode
 
     g = torch.Generator().manual_seed(1)
     env_config = {"control_dt": dt} if dt is not None else {}
