@@ -40,7 +40,7 @@ class DynamicsPlanner:
              warm_rows: Any = None) -> _Result:
         E = s0.shape[0]
         actions = self.force.expand(E, self.horizon, 2)
-        rows = self.system.rollout(s0.to(torch.float64), actions).to(torch.float32)  # (E, 12, 6)
+        rows = self.system.simulate(s0.to(torch.float64), actions).to(torch.float32)  # (E, 12, 6)
         rows[:, 1:, 0:2] += self.bias
         return _Result(rows, {"home": -rows[:, :, 0:2].pow(2).sum(-1).mean(-1)})
 

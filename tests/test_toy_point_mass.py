@@ -45,7 +45,7 @@ def test_rollout_and_windows() -> None:
     pm = PointMass()
     s0 = torch.zeros(2, 4)
     acts = torch.ones(2, 5, 2)
-    traj = pm.rollout(s0, acts)
+    traj = pm.simulate(s0, acts)
     assert traj.shape == (2, 5, 6) and float(pm.dynamics_residual(traj).max()) == 0.0
     ep = torch.arange(2 * 7 * 6, dtype=torch.float32).view(2, 7, 6)
     w = make_windows(ep, 3, stride=2)
@@ -54,4 +54,4 @@ def test_rollout_and_windows() -> None:
     with pytest.raises(DmpcError):
         make_windows(ep, 8)
     with pytest.raises(DmpcError):
-        pm.rollout(torch.zeros(2, 3), acts)
+        pm.simulate(torch.zeros(2, 3), acts)

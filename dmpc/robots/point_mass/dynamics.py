@@ -53,10 +53,10 @@ class PointMass:
         vel_next = vel + self.dt * (force / self.mass - self.damping * vel)
         return torch.cat([pos + self.dt * vel_next, vel_next], dim=-1)
 
-    def rollout(self, s0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def simulate(self, s0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """(B, 4), (B, T, 2) -> (B, T, 6) rows (s_t, clipped a_t) for t = 0..T-1."""
         if s0.ndim != 2 or s0.shape[-1] != 4 or actions.ndim != 3 or actions.shape[-1] != 2:
-            raise DmpcError(f"rollout expects s0 (B, 4) and actions (B, T, 2); got {tuple(s0.shape)}, "
+            raise DmpcError(f"simulate expects s0 (B, 4) and actions (B, T, 2); got {tuple(s0.shape)}, "
                             f"{tuple(actions.shape)}")
         rows, s = [], s0
         for t in range(actions.shape[1]):
