@@ -21,7 +21,7 @@ import numpy as np
 class Go2Metrics:
     """Accumulates the Go2's summary measures over a run; :meth:`step` also gives the CSV values."""
 
-    columns = ("vx", "vy", "yaw_rate", "cmd_vx", "cmd_vy", "cmd_yaw", "base_height", "mech_power", "base_x",
+    columns = ("vx", "vy", "vz", "yaw_rate", "cmd_vx", "cmd_vy", "cmd_yaw", "base_height", "mech_power", "base_x",
                "base_y")
     labels = {"velocity_error": ("velocity error E_v", ".1%"), "energy_per_meter": ("energy per meter (J/m)", ".1f"),
               "mean_power": ("mean mechanical power (W)", ".1f"), "distance": ("distance travelled (m)", ".1f"),
@@ -58,7 +58,7 @@ class Go2Metrics:
         pos = np.asarray(info["base_pos"][:2], dtype=np.float64)
         self.distance += float(np.linalg.norm(pos - self.positions[key]))
         self.positions[key] = pos
-        return [*np.round(v, 4), *np.round(c, 4), round(float(info["base_height"]), 4), round(power, 3),
+        return [*np.round(v, 4), round(float(w[2]), 4), *np.round(c, 4), round(float(info["base_height"]), 4), round(power, 3),
                 round(float(pos[0]), 4), round(float(pos[1]), 4)]
 
     def summary(self) -> dict[str, float | None]:
