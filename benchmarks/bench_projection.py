@@ -153,7 +153,7 @@ class Row:
 def run_table(args: argparse.Namespace) -> None:
     device, dtype = args.device, getattr(torch, args.dtype)
     lay = go2_layout()
-    ctx = BuildContext(layout=lay, horizon=H, dt=0.02, device=device)
+    ctx = BuildContext(layout=lay, length=H, dt=0.02, device=device)
     gemm = gemm_ms(device)
     y0 = torch.randn(16, H, lay.dim, device=device)
     _, op_cpu, op_wall = timed(lambda y: y + y, [y0] * 201)
@@ -210,7 +210,7 @@ def run_table(args: argparse.Namespace) -> None:
 def run_stress(args: argparse.Namespace) -> None:
     warnings.filterwarnings("ignore")
     lay = go2_layout()
-    ctx = BuildContext(layout=lay, horizon=H, dt=0.02)
+    ctx = BuildContext(layout=lay, length=H, dt=0.02)
     sets = {k: v for k, v in make_sets(ctx, args.seed).items() if k not in ("box (joint_limits)",)}
     fails: collections.Counter[tuple[str, int, str]] = collections.Counter()
     calls: collections.Counter[tuple[str, int, str]] = collections.Counter()

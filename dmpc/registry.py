@@ -40,12 +40,21 @@ BUILTIN_MODULES = ("dmpc.rewards", "dmpc.constraints")
 
 @dataclass(frozen=True)
 class BuildContext:
-    """What a term may know when it is built: the layout, the trajectory length and the time step."""
+    """What a term may know when it is built: the layout, the trajectory length and the time step.
+
+    ``length`` is L, the rows of the trajectories the term will read (the current state and H
+    planned steps); ``horizon`` is H = L - 1, as in ``planner.horizon``.
+    """
 
     layout: Any  # dmpc.layout.Layout (Any avoids an import cycle for plugin authors' type checkers)
-    horizon: int
+    length: int
     dt: float
     device: str = "cpu"
+
+    @property
+    def horizon(self) -> int:
+        """H = L - 1: the planned steps after the current one (``planner.horizon``)."""
+        return self.length - 1
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Load a task file and build its objective: the composite reward and the constraint set.
 
     load_task("tasks/walk.yaml", ["rewards.energy.weight=0.5"])  -> Task
-    task.build_objective(layout, horizon_steps, dt)               -> Objective
+    task.build_objective(layout, length, dt)                      -> Objective   (length L = H + 1 rows)
 
 Loading composes the YAML (Hydra), validates it (pydantic), imports the task's plugins and
 checks every term's parameters against its signature. Building resolves field and element names
@@ -40,12 +40,12 @@ class Task:
     def base_dir(self) -> Path:
         return self.path.parent
 
-    def build_objective(self, layout: Layout, horizon_steps: int, dt: float, device: str = "cpu") -> Objective:
-        """Bind every enabled reward term and constraint set to ``layout`` (trajectory length ``horizon_steps``)."""
+    def build_objective(self, layout: Layout, length: int, dt: float, device: str = "cpu") -> Objective:
+        """Bind every enabled reward term and constraint set to ``layout``, for trajectories of L = H + 1 rows."""
         from dmpc.constraints.intersection import Intersection
         from dmpc.rewards.composite import CompositeReward
 
-        ctx = BuildContext(layout=layout, horizon=horizon_steps, dt=dt, device=device)
+        ctx = BuildContext(layout=layout, length=length, dt=dt, device=device)
         terms = []
         for name, r in self.spec.rewards.items():
             info = _term("reward", r.term, where=f"rewards.{name}.term")

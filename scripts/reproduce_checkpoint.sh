@@ -8,6 +8,8 @@
 #   bash scripts/reproduce_checkpoint.sh finetuned   # dmpc/assets/go2_walk_finetuned: the shipped go2_walk
 #                                                #   finetuned under domain randomization (~20 s collection,
 #                                                #   ~9 min finetuning on 2 shared cores; bit-identical weights)
+#   bash scripts/reproduce_checkpoint.sh policy      # dmpc/assets/go2_walk_policy: the Diffusion Policy baseline
+#                                                #   (Table I's first column) on the same demonstrations
 # Pass STEPS=... to train longer. A killed run continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,7 +18,8 @@ case "$VARIANT" in
   default) NAME=go2_walk; WIDTH=128; STEPS=${STEPS:-12000}; VAL_EVERY=3000 ;;
   small) NAME=go2_walk_small; WIDTH=64; STEPS=${STEPS:-8000}; VAL_EVERY=4000 ;;
   finetuned) NAME=go2_walk_finetuned ;;
-  *) echo "usage: $0 [default|small|finetuned]" >&2; exit 2 ;;
+  policy) NAME=go2_walk_policy; STEPS=${STEPS:-8000} ;;
+  *) echo "usage: $0 [default|small|finetuned|policy]" >&2; exit 2 ;;
 esac
 if [ "$VARIANT" = finetuned ]; then
   # randomized demonstrations for the replay mix, then reward-weighted finetuning of go2_walk
@@ -31,6 +34,13 @@ if [ "$VARIANT" = finetuned ]; then
     env.command.mode=random '+env.command.vx=[0.3,1.1]' '+env.command.vy=[0.0,0.0]' '+env.command.yaw=[0.0,0.0]'
   mkdir -p "dmpc/assets/$NAME"
   cp "runs/finetune/$NAME/checkpoint.json" "runs/finetune/$NAME/checkpoint.safetensors" "dmpc/assets/$NAME/"
+  exit 0
+fi
+if [ "$VARIANT" = policy ]; then
+  dmpc collect --out data/go2.h5 --episodes 240 --seconds 20 --workers 2 --seed 0 --resume
+  dmpc train-policy --dataset data/go2.h5 --out "runs/train/$NAME" --steps "$STEPS" --no-progress --overwrite
+  mkdir -p "dmpc/assets/$NAME"
+  cp "runs/train/$NAME/checkpoint.json" "runs/train/$NAME/checkpoint.safetensors" "dmpc/assets/$NAME/"
   exit 0
 fi
 RESUME=""

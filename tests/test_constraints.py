@@ -20,7 +20,7 @@ B, H = 32, 12
 NAMES = tuple(f"j{i}" for i in range(12))
 LAYOUT = Layout((Field("q", 12, "action", NAMES), Field("v", 3, "action")))  # D = 15; v has no element names
 # (action fields: every step is constrained; on state fields step 0, the measured state, is left out)
-CTX = BuildContext(layout=LAYOUT, horizon=H, dt=0.02)
+CTX = BuildContext(layout=LAYOUT, length=H, dt=0.02)
 RNG = np.random.default_rng(7)
 POLY_A = RNG.normal(size=(20, 12))
 POLY_B = RNG.uniform(0.5, 1.5, size=20)  # contains a ball around 0, so it is never empty
@@ -356,7 +356,7 @@ def test_intersection_method_follows_members_and_flattens() -> None:
 def test_state_field_leaves_the_measured_step_alone() -> None:
     """On a state field the default steps start at 1: step 0 is s0, which the sampler re-imposes."""
     layout = Layout((Field("q", 2, "state", ("a", "b")), Field("u", 2, "action")))
-    ctx = BuildContext(layout=layout, horizon=5, dt=0.1)
+    ctx = BuildContext(layout=layout, length=5, dt=0.1)
     s = registry.get("constraint", "box").bind(ctx, {"field": "q", "low": -1.0, "high": 1.0}, where="c")
     tau = torch.full((3, 5, 4), 5.0)
     out = s.project(tau)
@@ -416,7 +416,7 @@ def test_nan_plan_through_a_builtin_projection_is_a_failed_plan() -> None:
             return type("R", (), {"total": total, "terms": {}})()
 
     layout, horizon = point_mass_layout(), 10
-    box = registry.get("constraint", "box").bind(BuildContext(layout=layout, horizon=horizon, dt=DT),
+    box = registry.get("constraint", "box").bind(BuildContext(layout=layout, length=horizon, dt=DT),
                                                  {"field": "force", "low": -1.0, "high": 1.0}, "constraints.box")
     box.name = "force_box"  # the task loader names a set after its YAML key
     normalizer = Normalizer.fit(torch.randn(64, horizon, layout.dim, generator=torch.Generator().manual_seed(0)))

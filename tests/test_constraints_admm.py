@@ -15,7 +15,7 @@ from dmpc.layout import Field, Layout
 from dmpc.registry import BuildContext
 
 LAYOUT = Layout((Field("q", 12, "action", tuple(f"j{i}" for i in range(12))), Field("v", 3, "action")))
-CTX = BuildContext(layout=LAYOUT, horizon=12, dt=0.02)
+CTX = BuildContext(layout=LAYOUT, length=12, dt=0.02)
 F64 = torch.float64
 pytestmark = [pytest.mark.filterwarnings("ignore:The problem includes expressions:UserWarning"),
               pytest.mark.filterwarnings("ignore:Solution may be inaccurate:UserWarning")]

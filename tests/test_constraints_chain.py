@@ -268,7 +268,7 @@ def test_any_device_dtype_and_batch_shape() -> None:
 def test_fast_projector_uses_the_chain_solver() -> None:
     names = tuple(f"j{i}" for i in range(4))
     layout = Layout((Field("q", 4, "state", names), Field("a", 4, "action", names)))
-    ctx = BuildContext(layout=layout, horizon=12, dt=0.02)
+    ctx = BuildContext(layout=layout, length=12, dt=0.02)
     cases = {
         "rate_limit": C.rate_limit(ctx, field="a", delta=0.2),
         "rate_limit with gaps": C.rate_limit(ctx, field="a", delta=0.2, steps=[1, 2, 5, 6, 7, 11]),

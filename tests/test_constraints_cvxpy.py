@@ -25,7 +25,7 @@ from dmpc.registry import BuildContext, get
 H = 12
 NAMES = tuple(f"j{i}" for i in range(12))
 LAYOUT = Layout((Field("q", 12, "action", NAMES), Field("v", 3, "action")))
-CTX = BuildContext(layout=LAYOUT, horizon=H, dt=0.02)
+CTX = BuildContext(layout=LAYOUT, length=H, dt=0.02)
 RNG = np.random.default_rng(3)
 POLY_A = RNG.normal(size=(20, 12))
 POLY_B = RNG.uniform(0.5, 1.5, size=20)

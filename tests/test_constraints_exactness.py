@@ -27,7 +27,7 @@ from dmpc.robots.go2.constants import layout
 REPO = Path(__file__).resolve().parent.parent
 H = 12
 LAYOUT = layout()
-CTX = BuildContext(layout=LAYOUT, horizon=H, dt=0.02)
+CTX = BuildContext(layout=LAYOUT, length=H, dt=0.02)
 RNG = np.random.default_rng(5)
 POLY_A, POLY_B = RNG.normal(size=(30, 12)), RNG.uniform(0.5, 1.5, 30)
 FEAS = 1e-8  # violation of a fast output, relative to 1 + max |y|

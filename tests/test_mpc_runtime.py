@@ -517,7 +517,7 @@ def toy_sampler(model: ToyModel, *, guidance: bool, scale: float = 100.0, n: int
     from dmpc.robots.point_mass.dynamics import DT, point_mass_layout
 
     layout = point_mass_layout()
-    ctx = BuildContext(layout=layout, horizon=H_TOY + 1, dt=DT)
+    ctx = BuildContext(layout=layout, length=H_TOY + 1, dt=DT)
     reward = CompositeReward([("goal", 1.0, FieldTargetL2(ctx, field="pos", target=list(goal)))])
     return DiffusionSampler(model.wrapper, model.scheduler, reward, None, layout, DT,  # type: ignore[arg-type]
                             n_candidates=n, guidance=guidance, guidance_scale=scale)

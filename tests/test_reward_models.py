@@ -92,7 +92,7 @@ def test_save_load_round_trip_same_predictions(fitted: tuple[Path, dict]) -> Non
 def _term(path: Path, layout: Layout = LAYOUT, horizon: int = L, dt: float = DT, **params: object):  # noqa: ANN202
     registry.load_builtins()
     info = registry.get("reward", "neural_reward")
-    return info.bind(BuildContext(layout=layout, horizon=horizon, dt=dt), {"checkpoint": str(path), **params},
+    return info.bind(BuildContext(layout=layout, length=horizon, dt=dt), {"checkpoint": str(path), **params},
                      where="rewards.nr.params")
 
 

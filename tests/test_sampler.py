@@ -194,7 +194,7 @@ def test_registered_box_builder_projects_to_zero_violation(toy: Toy) -> None:
     from dmpc.registry import BuildContext, get, load_builtins
 
     load_builtins()
-    ctx = BuildContext(layout=toy.layout, horizon=H, dt=DT)
+    ctx = BuildContext(layout=toy.layout, length=H, dt=DT)
     box = get("constraint", "box").bind(ctx, {"field": "force", "low": -0.4, "high": 0.4}, "constraints.box")
     res = make(toy, constraints=box, n_candidates=16).plan(s0_batch(toy, 3), generator=gen(9))
     assert float(res.candidate_violation.max()) == 0.0

@@ -209,8 +209,9 @@ def affine_eq(ctx: BuildContext, *, field: str, A: list[list[float]], b: list[fl
 def rate_limit(ctx: BuildContext, *, field: str, delta: float | list[float], elements: Elements = None,
                steps: list[int] | None = None, method: Literal["fast", "cvxpy"] = "fast") -> RateLimit:
     """|x_t - x_{t-1}| <= delta per element (exact projection); steps are the t >= 1 it limits (default all)."""
-    if ctx.horizon < 2:
-        raise DmpcError(f"rate_limit '{field}': needs a horizon of at least 2 steps, got {ctx.horizon}")
+    if ctx.length < 2:
+        raise DmpcError(f"rate_limit '{field}': needs trajectories of at least 2 rows (planner.horizon >= 1), "
+                        f"got {ctx.length}")
     sel = select(ctx, "rate_limit", field, elements, steps, first_step=1)
     d = sel.per_element("delta", delta)
     assert d is not None

@@ -77,7 +77,7 @@ def select(ctx: BuildContext, kind: str, field: str, elements: Sequence[str | in
     """
     label = f"{kind} '{field}'"
     layout = ctx.layout
-    horizon = int(ctx.horizon)
+    horizon = int(ctx.length)
     if horizon < 1:
         raise DmpcError(f"{label}: the horizon must be at least 1, got {horizon}")
     try:

@@ -42,10 +42,10 @@ class NeuralReward:
         if diffs:
             raise DmpcError(f"{t}.checkpoint: {checkpoint}: the reward model's layout does not match the task's: "
                             + "; ".join(diffs))
-        if loaded.horizon + 1 != ctx.horizon:
+        if loaded.horizon != ctx.horizon:
             raise DmpcError(f"{t}.checkpoint: {checkpoint}: the reward model reads windows of {loaded.horizon + 1} "
-                            f"steps (H = {loaded.horizon}) but the task's trajectories have {ctx.horizon} "
-                            f"(planner.horizon = {ctx.horizon - 1})")
+                            f"steps (H = {loaded.horizon}) but the task's trajectories have {ctx.length} "
+                            f"(planner.horizon = {ctx.horizon})")
         if abs(loaded.dt - float(ctx.dt)) > 1e-9 * max(1.0, abs(loaded.dt)):
             raise DmpcError(f"{t}.checkpoint: {checkpoint}: the reward model was trained at dt = {loaded.dt} s, "
                             f"the task runs at dt = {ctx.dt} s")

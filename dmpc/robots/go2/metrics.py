@@ -58,8 +58,8 @@ class Go2Metrics:
         pos = np.asarray(info["base_pos"][:2], dtype=np.float64)
         self.distance += float(np.linalg.norm(pos - self.positions[key]))
         self.positions[key] = pos
-        return [*np.round(v, 4), round(float(w[2]), 4), *np.round(c, 4), round(float(info["base_height"]), 4), round(power, 3),
-                round(float(pos[0]), 4), round(float(pos[1]), 4)]
+        return [*np.round(v, 4), round(float(w[2]), 4), *np.round(c, 4), round(float(info["base_height"]), 4),
+                round(power, 3), round(float(pos[0]), 4), round(float(pos[1]), 4)]
 
     def summary(self) -> dict[str, float | None]:
         return {
