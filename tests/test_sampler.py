@@ -521,7 +521,7 @@ def test_x0_guidance_reaches_the_executed_actions(toy: Toy) -> None:
 
     def planned_and_executed(**kw: object) -> tuple[float, float]:
         plan = make(toy, reward=reward, n_candidates=1, **kw).plan(s0, generator=gen(46)).trajectory
-        executed = toy.system.rollout(s0, plan[:, :, 4:6])
+        executed = toy.system.simulate(s0, plan[:, :, 4:6])
         return (-(plan[:, -1, :2] - reward.goal).pow(2).sum(-1).mean().item(),
                 -(executed[:, -1, :2] - reward.goal).pow(2).sum(-1).mean().item())
 
