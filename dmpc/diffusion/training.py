@@ -31,20 +31,32 @@ def x0_loss(
     generator: torch.Generator | None = None,
     *,
     cond_idx: Sequence[int] | None = None,
+    k: torch.Tensor | None = None,
+    noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Scalar x0-prediction MSE of ``wrapper.model`` on the physical batch ``tau_phys`` (B, H, D).
 
     ``cond_idx``: columns of the first step that are given at sampling time (the sampler imposes
     s0 on ``layout.indices("state")``). When set, those entries of x_k are replaced by their clean
     values, so the model trains on the inputs it will see when planning. None: plain objective.
+
+    ``k`` (B,) and ``noise`` (B, H, D): the diffusion steps and the noise to use instead of drawing
+    them from ``generator`` (which draws k first, then the noise). A data-parallel rank passes its
+    rows of the draws made for the whole minibatch (:mod:`dmpc.apps.distributed`).
     """
     if tau_phys.ndim != 3 or tau_phys.shape[1:] != (wrapper.horizon, wrapper.dim):
         raise DmpcError(f"training batch must be (B, {wrapper.horizon}, {wrapper.dim}), got {tuple(tau_phys.shape)}")
     B = tau_phys.shape[0]
     device = tau_phys.device
     x0 = wrapper.normalize(tau_phys)
-    k = scheduler.sample_training_steps(B, device, generator)
-    noise = torch.randn(x0.shape, generator=generator, device=device, dtype=x0.dtype)
+    if k is None:
+        k = scheduler.sample_training_steps(B, device, generator)
+    elif k.shape != (B,):
+        raise DmpcError(f"diffusion steps k must be shaped ({B},), got {tuple(k.shape)}")
+    if noise is None:
+        noise = torch.randn(x0.shape, generator=generator, device=device, dtype=x0.dtype)
+    elif noise.shape != x0.shape:
+        raise DmpcError(f"noise must be shaped {tuple(x0.shape)} like the batch, got {tuple(noise.shape)}")
     x_k = scheduler.add_noise(x0, noise, k)
     if cond_idx is not None and len(cond_idx) > 0:
         idx = list(cond_idx)
