@@ -20,6 +20,12 @@ reproduces an uninterrupted run bit for bit. The config must be the same as the 
 the operational fields (``RESUME_FREE_FIELDS``: out, device, logging/saving cadence, resume,
 overwrite); otherwise a DmpcError names the fields that differ.
 
+Under ``torchrun --nproc_per_node=W`` the same run is data-parallel (:mod:`dmpc.apps.distributed`):
+``batch_size`` stays the global minibatch, every rank draws it (indices, k, noise) from the same
+generator and computes B / W of it, the gradients are averaged, rank 0 writes the files. The result
+equals the one-process run up to float summation order, and a run saved under one world size
+resumes under another.
+
 CLI: ``dmpc train`` maps every :class:`TrainConfig` field to a flag of the same name (``--batch-size``
 for ``batch_size``; ``model_kwargs`` as JSON); see ``TrainConfig.model_fields`` for the
 descriptions.
@@ -39,13 +45,14 @@ from typing import Any, ClassVar, Literal
 import torch
 from pydantic import AliasChoices, ConfigDict, Field, field_validator, model_validator
 
+from dmpc.apps import distributed
+from dmpc.apps.distributed import Dist, tensors_digest
 from dmpc.apps.progress import ProgressView
 from dmpc.apps.signals import StopFlag
-from dmpc.device import resolve_device
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.normalizer import Normalizer
 from dmpc.diffusion.schedulers import DDPMScheduler
-from dmpc.diffusion.training import ema_update, optimizer_step, x0_loss
+from dmpc.diffusion.training import ema_update, x0_loss
 from dmpc.errors import DmpcError
 from dmpc.io.checkpoint import CheckpointMeta, save_checkpoint, state_tensors, strip_prefix
 from dmpc.io.dataset import Dataset, dataset_dt
@@ -230,13 +237,14 @@ def validation_loss(wrapper: DenoiserWrapper, scheduler: DDPMScheduler, data: to
 class _Run:
     """One training run's objects; ``save``/``restore`` go to and from ``train_state.safetensors``."""
 
-    def __init__(self, cfg: TrainConfig, layout: Layout, dt: float, device: torch.device, rows: torch.Tensor,
+    def __init__(self, cfg: TrainConfig, layout: Layout, dt: float, dist: Dist, rows: torch.Tensor,
                  train_starts: torch.Tensor, val_windows: torch.Tensor, normalizer: Normalizer,
                  data_info: dict[str, Any]) -> None:
         self.cfg = cfg
         self.layout = layout
         self.dt = dt
-        self.device = device
+        self.dist = dist
+        self.device = device = dist.device
         self.rows = rows.to(device)  # (R, D) every step row, physical
         self.train_starts = train_starts.to(device)  # (N_train,)
         self.steps_in_window = torch.arange(cfg.window, device=device)
@@ -265,9 +273,17 @@ class _Run:
                 "config": self.cfg.model_dump(mode="json"), "config_sha256": self.cfg.sha256(),
                 "data": self.data_info, "optimizer": opt_info, "history": self.history,
                 "val_loss": self.val_loss, "created_utc": self.created_utc, "saved_utc": utc_now(),
-                "rng_device": self.device.type}
+                "rng_device": self.device.type, "world_size": self.dist.world_size}
 
     def save(self) -> None:
+        """Rank 0 writes the state, the checkpoint and the log; under DDP the ranks first check that they
+        hold the same weights and RNG state (so the one saved state is every rank's)."""
+        if self.dist.active:
+            self.dist.check_same("the weights and the RNG state", tensors_digest(
+                [*self.model.state_dict().values(), *self.ema.state_dict().values(), self.gen.get_state()]))
+        self.dist.on_main(self._write)
+
+    def _write(self) -> None:
         tensors = {**state_tensors(self.model, "model"), **state_tensors(self.ema, "ema")}
         tensors.update({f"normalizer.{k}": v for k, v in self.wrapper.normalizer.to_tensors().items()})
         opt_tensors, opt_info = optimizer_tensors(self.opt)
@@ -290,6 +306,8 @@ class _Run:
     def restore(self) -> None:
         path = self.out / STATE_FILE
         tensors, doc = read_state(path, STATE_FORMAT, STATE_VERSION, "training state")
+        self.dist.check_same(f"the state read from {path} (is out on a shared file system?)",
+                             str(doc.get("tensors_sha256")))
         check_same_config(doc, self.cfg.model_dump(mode="json"), self.cfg.sha256(), RESUME_FREE_FIELDS, path.parent)
         for key in ("sha256", "n_train", "n_val"):
             if doc["data"].get(key) != self.data_info.get(key):
@@ -315,28 +333,38 @@ class _Run:
 
     # -- the loop ----------------------------------------------------------------------------
     def run(self, progress: bool, callback: Callback | None) -> None:
-        cfg = self.cfg
+        cfg, dist, B = self.cfg, self.dist, self.cfg.batch_size
         n = self.train_starts.shape[0]
+        shard = dist.shard(B)  # this rank's rows of every minibatch (all of them in one process)
+        noise_shape = (B, cfg.window, self.layout.dim)
+        noise_dtype = torch.promote_types(self.rows.dtype, self.wrapper.dtype)
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.model.train()
         acc = torch.zeros((), device=self.device)
         acc_n = 0
-        with ProgressView(progress) as view, StopFlag() as stop:
+        stop_agreed = False  # under DDP the ranks agree on a stop through the gradient all_reduce
+        with ProgressView(progress and dist.is_main()) as view, StopFlag() as stop:
             bar = view.add("train", total=cfg.steps, completed=self.step, info="loss -  val -")
             while self.step < cfg.steps:
-                if stop():  # Ctrl-C / SIGTERM between two steps: save, so --resume continues from here
-                    self.save()
+                if stop_agreed or (not dist.active and stop()):  # Ctrl-C / SIGTERM between two steps: save,
+                    self.save()                                     # so --resume continues from here
                     raise KeyboardInterrupt(f"training interrupted at step {self.step}; saved in {self.out}")
                 lr = learning_rate(cfg, self.step)
                 for g in self.opt.param_groups:
                     g["lr"] = lr
-                idx = torch.randint(0, n, (cfg.batch_size,), device=self.device, generator=self.gen)
-                batch = self.rows[self.train_starts[idx][:, None] + self.steps_in_window]  # (B, L, D)
-                loss = x0_loss(self.wrapper, self.scheduler, batch, generator=self.gen, cond_idx=self.cond_idx)
-                optimizer_step(self.opt, loss, params, cfg.grad_clip)
+                # the whole minibatch's draws on every rank, in x0_loss's order: indices, k, noise
+                idx = torch.randint(0, n, (B,), device=self.device, generator=self.gen)
+                k = self.scheduler.sample_training_steps(B, self.device, self.gen)
+                noise = torch.randn(noise_shape, generator=self.gen, device=self.device, dtype=noise_dtype)
+                batch = self.rows[self.train_starts[idx[shard]][:, None] + self.steps_in_window]  # (B / W, L, D)
+                loss = x0_loss(self.wrapper, self.scheduler, batch, cond_idx=self.cond_idx, k=k[shard],
+                               noise=noise[shard])
+                reduced = dist.optimizer_step(self.opt, loss, params, cfg.grad_clip,
+                                              [float(stop())] if dist.active else [])
+                stop_agreed = dist.active and bool(reduced[1] > 0)
                 ema_update(self.ema, self.model, min(cfg.ema_decay, (1 + self.step) / (10 + self.step)))
                 self.step += 1
-                acc += loss.detach()
+                acc += reduced[0]  # the loss of the whole minibatch
                 acc_n += 1
                 last = self.step == cfg.steps
                 if self.step % cfg.log_every == 0 or last:
@@ -361,7 +389,7 @@ class _Run:
                 if self.step % cfg.save_every == 0 or last:
                     self.save()
                 if callback is not None:
-                    callback(self.step, float(loss.detach()))
+                    callback(self.step, float(reduced[0]))
                 view.update(bar, completed=self.step)
         self.model.eval()
 
@@ -407,10 +435,11 @@ def train_on_data(
     _check_model_kwargs(cfg)
     if not bool(torch.isfinite(data.rows).all()):
         raise DmpcError("training windows contain NaN or inf")
-    device = resolve_device(cfg.device)
+    dist = distributed.context(cfg.device)  # torchrun's world (one process outside it); nothing joined yet
     train_idx, val_idx = split_windows(data.num_windows, data.episode_ids, cfg.val_fraction, cfg.seed)
     if train_idx.numel() == 0:
         raise DmpcError("val_fraction leaves no training windows")
+    dist.check_batch(cfg.batch_size, int(train_idx.numel()), "training windows")
     if val_idx.numel() > cfg.val_max_windows:  # evenly spread over the held-out episodes
         val_idx = val_idx[torch.linspace(0, val_idx.numel() - 1, cfg.val_max_windows).round().long().unique()]
     train_starts = data.starts[train_idx]
@@ -424,15 +453,17 @@ def train_on_data(
         sha = h.hexdigest()
     data_info = {"path": dataset_path, "sha256": sha, "n_windows": data.num_windows,
                  "n_train": int(train_idx.numel()), "n_val": int(val_idx.numel())}
-    prepare_run_folder(Path(cfg.out), state_file=STATE_FILE, owned=OWNED_FILES, resume=cfg.resume,
-                       overwrite=cfg.overwrite, what="training run", markers=("checkpoint.json",))
-    run = _Run(cfg, layout, float(dt), device, data.rows, train_starts, val_windows, normalizer, data_info)
-    if cfg.resume:
-        run.restore()
-    if run.step >= cfg.steps:  # nothing left to do; make sure the checkpoint reflects the state
-        run.save()
-    else:
-        run.run(progress, callback)
+    with dist.connect("dmpc train"):
+        dist.on_main(lambda: prepare_run_folder(Path(cfg.out), state_file=STATE_FILE, owned=OWNED_FILES,
+                                                resume=cfg.resume, overwrite=cfg.overwrite, what="training run",
+                                                markers=("checkpoint.json",)))
+        run = _Run(cfg, layout, float(dt), dist, data.rows, train_starts, val_windows, normalizer, data_info)
+        if cfg.resume:
+            run.restore()
+        if run.step >= cfg.steps:  # nothing left to do; make sure the checkpoint reflects the state
+            run.save()
+        else:
+            run.run(progress, callback)
     return TrainResult(path=Path(cfg.out), step=run.step, wrapper=run.wrapper, ema_wrapper=run.ema_wrapper,
                        history=run.history, val_loss=run.val_loss)
 
@@ -470,7 +501,7 @@ def train(cfg: TrainConfig, progress: bool = True, callback: Callback | None = N
     ds = load_dataset_windows(cfg.dataset, cfg.window, cfg.dt)
     result = train_on_data(ds.data, ds.layout, cfg, dt=ds.dt, progress=progress, callback=callback,
                            dataset_path=ds.path, dataset_sha256=ds.sha256)
-    if progress:
+    if progress and distributed.is_main_process():
         from rich.console import Console
 
         val = f", val loss {result.val_loss:.4f}" if result.val_loss is not None else ""

@@ -1,4 +1,8 @@
-"""`dmpc train`: fit the trajectory-diffusion prior on a dataset; every TrainConfig field is a flag."""
+"""`dmpc train`: fit the trajectory-diffusion prior on a dataset; every TrainConfig field is a flag.
+
+Under ``torchrun --nproc_per_node=N -m dmpc train ...`` the run is data-parallel (dmpc.apps.distributed);
+rank 0 prints, the other ranks exit quietly with the same code.
+"""
 
 from __future__ import annotations
 
@@ -16,9 +20,12 @@ def _args(p: argparse.ArgumentParser) -> None:
 
 @command("train", "train the diffusion prior on a dataset (x0 loss, EMA, resumable)", _args)
 def _train(args: argparse.Namespace) -> int:
+    from dmpc.apps.distributed import is_main_process, quiet_errors_off_main
     from dmpc.apps.train import TrainConfig, parse_train_config, train
 
-    cfg = parse_train_config(config_values(args, TrainConfig), source="dmpc train")
-    path = train(cfg)
-    print(f"checkpoint: {path}")
+    with quiet_errors_off_main():
+        cfg = parse_train_config(config_values(args, TrainConfig), source="dmpc train")
+        path = train(cfg)
+    if is_main_process():
+        print(f"checkpoint: {path}")
     return 0
