@@ -52,11 +52,10 @@ import torch
 from pydantic import Field
 
 from dmpc import robots
+from dmpc.apps import distributed
 from dmpc.apps.progress import ProgressView
-from dmpc.device import resolve_device
 from dmpc.diffusion.normalizer import Normalizer
 from dmpc.diffusion.schedulers import DDPMScheduler, Scheduler, scheduler_from_config
-from dmpc.diffusion.training import optimizer_step
 from dmpc.errors import DmpcError, unknown
 from dmpc.io.checkpoint import layout_differences, load_checkpoint
 from dmpc.io.dataset import Dataset, dataset_dt
@@ -180,10 +179,14 @@ class RewardTrainResult:
 
 
 def _noised(model: RewardModel, scheduler: Scheduler, tau: torch.Tensor, k: torch.Tensor,
-            generator: torch.Generator | None) -> torch.Tensor:
-    """(B, L, D) physical windows -> their normalized x_k (first state clean when the model says so)."""
+            generator: torch.Generator | None, noise: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, L, D) physical windows -> their normalized x_k (first state clean when the model says so).
+
+    ``noise`` (B, L, D): use it instead of a draw from ``generator`` (a data-parallel rank's rows of the
+    minibatch's draw)."""
     x0 = model.normalizer.normalize(tau)
-    noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
+    if noise is None:
+        noise = torch.randn(x0.shape, generator=generator, device=x0.device, dtype=x0.dtype)
     x = scheduler.add_noise(x0, noise, k)
     if model.cond_idx:
         x = x.clone()
@@ -244,6 +247,10 @@ def fit_reward_model(
     (the prior's). Returns the model (eval mode, frozen) and its metrics (:func:`evaluate`) on at most
     ``val_max_windows`` held-out windows, evenly spread (on the training windows when ``val_fraction``
     is 0).
+
+    Under torchrun the fit is data-parallel (:mod:`dmpc.apps.distributed`): every rank draws the whole
+    minibatch (windows, k, noise) and computes its shard; the gradients are averaged; ``batch_size`` is
+    the global minibatch. The result equals the one-process fit up to float summation order.
     """
     data = windows if isinstance(windows, WindowSet) else None
     if data is None:
@@ -251,7 +258,7 @@ def fit_reward_model(
             shape = tuple(windows.shape) if isinstance(windows, torch.Tensor) else type(windows).__name__
             raise DmpcError(f"reward-model windows must be (N, L, {layout.dim}), got {shape}")
         data = WindowSet.from_windows(windows, episode_ids)
-    n, length, dim = data.num_windows, data.length, data.rows.shape[1]
+    n, dim = data.num_windows, data.rows.shape[1]
     if dim != layout.dim:
         raise DmpcError(f"reward-model windows have width {dim} but the layout has {layout.dim}")
     if n == 0:
@@ -260,10 +267,24 @@ def fit_reward_model(
         raise DmpcError(f"labels must be shaped ({n},), got {tuple(labels.shape)}")
     if not (bool(torch.isfinite(data.rows).all()) and bool(torch.isfinite(labels).all())):
         raise DmpcError("reward-model windows or labels contain NaN or inf")
-    dev = resolve_device(device)
+    dist = distributed.context(device)  # torchrun's world (one process outside it)
     train_idx, val_idx = split_windows(n, data.episode_ids, val_fraction, seed)
     if train_idx.numel() == 0:
         raise DmpcError("val_fraction leaves no training windows")
+    dist.check_batch(batch_size, int(train_idx.numel()), "training windows")
+    with dist.connect("dmpc train-reward"):
+        return _fit(dist, data, labels, layout, scheduler, train_idx, val_idx, normalizer=normalizer, steps=steps,
+                    batch_size=batch_size, lr=lr, weight_decay=weight_decay, val_max_windows=val_max_windows,
+                    seed=seed, condition_first_state=condition_first_state, net_kwargs=net_kwargs,
+                    progress=progress)
+
+
+def _fit(dist: distributed.Dist, data: WindowSet, labels: torch.Tensor, layout: Layout, scheduler: Scheduler,
+         train_idx: torch.Tensor, val_idx: torch.Tensor, *, normalizer: Normalizer | None, steps: int,
+         batch_size: int, lr: float, weight_decay: float, val_max_windows: int, seed: int,
+         condition_first_state: bool, net_kwargs: dict[str, Any] | None, progress: bool) -> RewardTrainResult:
+    """The loop of :func:`fit_reward_model` on its checked inputs (every rank of a data-parallel fit)."""
+    dev, length, dim = dist.device, data.length, data.rows.shape[1]
     labels = labels.to(dtype=torch.float32)
     y_train = labels[train_idx]
     mean = float(y_train.mean())
@@ -290,18 +311,23 @@ def fit_reward_model(
     history: list[dict[str, float]] = []
     model.train()
     acc, acc_n = 0.0, 0
-    with ProgressView(progress) as view:
+    shard = dist.shard(batch_size)  # this rank's rows of every minibatch (all of them in one process)
+    noise_dtype = torch.promote_types(rows.dtype, model.normalizer.offset.dtype)
+    with ProgressView(progress and dist.is_main()) as view:
         bar = view.add("reward model", total=steps)
         for step in range(steps):
+            # the whole minibatch's draws on every rank, in the one-process order: windows, k, noise
             pick = torch.randint(0, train_starts.numel(), (batch_size,), device=dev, generator=gen)
-            batch = rows[train_starts[pick][:, None] + offsets[None, :]]  # (B, L, D)
             k = torch.randint(0, K + 1, (batch_size,), device=dev, generator=gen)
-            x = _noised(model, scheduler, batch, k, gen)
+            noise = torch.randn((batch_size, length, dim), generator=gen, device=dev, dtype=noise_dtype)
+            pick, k, noise = pick[shard], k[shard], noise[shard]
+            batch = rows[train_starts[pick][:, None] + offsets[None, :]]  # (B / W, L, D)
+            x = _noised(model, scheduler, batch, k, None, noise)
             target = (train_y[pick] - mean) / std
             loss = (model.net(x, k) - target).pow(2).mean()
-            optimizer_step(opt, loss, list(model.net.parameters()), 1.0)
+            reduced = dist.optimizer_step(opt, loss, list(model.net.parameters()), 1.0)
             sched.step()
-            value = float(loss.detach())
+            value = float(reduced[0])  # the loss of the whole minibatch
             if not math.isfinite(value):
                 raise DmpcError(f"reward-model training diverged at step {step}: loss is {value}; lower lr")
             acc += value
@@ -350,7 +376,8 @@ def _prior_settings(cfg: RewardModelConfig) -> tuple[dict[str, Any] | None, Norm
 def train_reward_model(cfg: RewardModelConfig) -> Path:
     """Train the reward model ``cfg`` describes on ``cfg.dataset``; returns the output folder.
 
-    Prints the held-out MAE / RMSE / R^2 when ``cfg.progress``.
+    Prints the held-out MAE / RMSE / R^2 when ``cfg.progress``. Under torchrun the fit is data-parallel
+    and rank 0 alone writes the model (after the fit, when the ranks no longer talk to each other).
     """
     if not isinstance(cfg, RewardModelConfig):
         raise DmpcError("train_reward_model: cfg must be a RewardModelConfig")
@@ -415,6 +442,8 @@ def train_reward_model(cfg: RewardModelConfig) -> Path:
                      "prior": None if cfg.prior is None else str(Path(cfg.prior).resolve()),
                      "normalizer_from": "prior" if prior_norm is not None else "dataset"},
     }
+    if not distributed.is_main_process():
+        return out
     ensure_dir(out)
     info = labels_of[cfg.label]
     save_reward_model(out, result.model, ds.layout, scheduler, horizon=horizon, dt=dt, label=cfg.label,
