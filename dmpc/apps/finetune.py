@@ -36,6 +36,14 @@ iteration (env seeds, planner noise, minibatches, diffusion noise) is derived fr
 iteration)``, so a resumed run repeats what the uninterrupted one would have done. The config must be
 the saved one except for ``RESUME_FREE_FIELDS``.
 
+Under ``torchrun --nproc_per_node=W`` (:mod:`dmpc.apps.distributed`) rank r rolls out its block of
+the ``envs`` envs (the same env seeds as in one process, a rank-specific planner seed), the ranks
+gather every segment so that their replay buffers agree, and the update is data-parallel: every
+rank draws the whole minibatch (windows, weights, k, noise), computes its B / W shard, and the
+gradients are averaged. Given the same buffer the update equals the one-process update up to float
+summation order; the rollouts are not the one-process rollouts (each rank plans its own envs in
+its own batch with its own noise), only drawn the same way. Rank 0 writes the files.
+
 ``from_scratch``: no demonstrations and no pretrained weights -- the model is built at random from
 the checkpoint's model spec (or ``model`` + ``model_kwargs``) for the robot's layout and the task's
 horizon; the first iteration plans with an identity normalizer, and its rollouts fit the normalizer,
@@ -59,15 +67,15 @@ import torch
 from pydantic import Field
 
 from dmpc import robots
+from dmpc.apps import distributed
 from dmpc.apps.evaluate import MPCPolicy
 from dmpc.apps.planner import build_planner
 from dmpc.apps.progress import ProgressView, sparkline
 from dmpc.apps.rollout import rollout as run_envs
-from dmpc.device import resolve_device
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.normalizer import Normalizer
 from dmpc.diffusion.schedulers import DDPMScheduler, scheduler_from_config
-from dmpc.diffusion.training import ema_update, optimizer_step, x0_loss
+from dmpc.diffusion.training import ema_update, x0_loss
 from dmpc.errors import DmpcError
 from dmpc.io import run_state
 from dmpc.io.checkpoint import (
@@ -440,10 +448,11 @@ def _iteration_seed(seed: int, iteration: int, stream: int) -> int:
 class _Finetune:
     """One run's objects (model, optimizer, buffer, planner); ``save``/``restore`` use STATE_FILE."""
 
-    def __init__(self, cfg: FinetuneConfig) -> None:
+    def __init__(self, cfg: FinetuneConfig, dist: distributed.Dist | None = None) -> None:
         self.cfg = cfg
+        self.dist = dist if dist is not None else distributed.Dist()
         self.out = Path(cfg.out)
-        self.device = resolve_device(cfg.device)
+        self.device = self.dist.device
         self.task = load_task(cfg.task, cfg.overrides)
         spec = self.task.spec
         self.layout, self.dt = resolve_layout(spec)
@@ -470,7 +479,8 @@ class _Finetune:
         self.env_steps_total = 0
         self.created_utc = utc_now()
         self.planner = self._build_planner()
-        self.envs = [robots.make(spec.robot, env_cfg) for _ in range(cfg.envs)]
+        self.env_ids = self.dist.split(cfg.envs)  # this rank's envs (all of them in one process)
+        self.envs = [robots.make(spec.robot, env_cfg) for _ in self.env_ids]
         self.phase_bar = 0  # the progress view's bar of the current phase (rollout / train)
 
     # -- setup --------------------------------------------------------------------------------
@@ -539,12 +549,13 @@ class _Finetune:
     def run_iteration(self, view: ProgressView) -> dict[str, Any]:
         cfg, it = self.cfg, self.iteration
         t0 = time.perf_counter()
-        seeds = [_iteration_seed(cfg.seed, it, 1) % (2**31) + i for i in range(cfg.envs)]
+        seeds = [_iteration_seed(cfg.seed, it, 1) % (2**31) + i for i in self.env_ids]
         self.planning_wrapper.model.eval()
         view.reset(self.phase_bar, total=int(round(cfg.rollout_seconds / self.dt)), description="rollout")
         ro = rollout_planner(self.planner, self.task, self.envs, seconds=cfg.rollout_seconds, seeds=seeds,
-                     planner_seed=_iteration_seed(cfg.seed, it, 2) % (2**31),
+                     planner_seed=(_iteration_seed(cfg.seed, it, 2) + 1_000_003 * self.dist.rank) % (2**31),
                      on_tick=lambda done, total: view.update(self.phase_bar, completed=done))
+        ro = self._gather(ro)  # every rank's segments, in env order: the replay buffers agree
         if not self.normalizer_fitted:
             rows = [r for r, _ in ro.segments if len(r)]
             if rows:
@@ -585,6 +596,16 @@ class _Finetune:
         self.iteration = it + 1
         return entry
 
+    def _gather(self, ro: RolloutResult) -> RolloutResult:
+        """The rollouts of every rank merged (env order; counts summed; wall time the slowest rank's)."""
+        if not self.dist.active:
+            return ro
+        parts = self.dist.gather(ro)
+        return RolloutResult(segments=[seg for p in parts for seg in p.segments],
+                             env_steps=sum(p.env_steps for p in parts), env_reward=sum(p.env_reward for p in parts),
+                             falls=sum(p.falls for p in parts), wall_s=max(p.wall_s for p in parts),
+                             plans=sum(p.plans for p in parts), nonfinite_plans=sum(p.nonfinite_plans for p in parts))
+
     def _in_range(self, ws: WindowSet) -> WindowSet:
         return windows_in_range(ws, self.wrapper.normalizer, self.cfg.max_normalized)
 
@@ -602,6 +623,7 @@ class _Finetune:
         gen = torch.Generator(device="cpu").manual_seed(_iteration_seed(cfg.seed, self.iteration, 3))
         noise_gen = torch.Generator(device=dev).manual_seed(_iteration_seed(cfg.seed, self.iteration, 4))
         params = [p for p in self.model.parameters() if p.requires_grad]
+        shard = self.dist.shard(cfg.batch_size)  # this rank's rows of every minibatch (all in one process)
         self.model.train()
         total = 0.0
         for step in range(cfg.steps_per_iteration):
@@ -615,13 +637,17 @@ class _Finetune:
                     idx = torch.randint(0, data.num_windows, (n,), generator=gen)
                     parts.append(data.gather(idx))
                     rets.append(data.returns[idx])
-            batch = torch.cat(parts).to(dev)
+            batch = torch.cat(parts).to(dev)  # the whole minibatch on every rank, and its weights (top-K of all)
             w = reward_weights(torch.cat(rets), cfg.temperature, cfg.top_k).to(dev)
-            loss = x0_loss(self.wrapper, self.scheduler, batch, w, noise_gen, cond_idx=self.cond_idx)
-            optimizer_step(self.opt, loss, params, cfg.grad_clip)
+            k = self.scheduler.sample_training_steps(batch.shape[0], dev, noise_gen)  # x0_loss's order: k, noise
+            noise = torch.randn(batch.shape, generator=noise_gen, device=dev,
+                                dtype=torch.promote_types(batch.dtype, self.wrapper.dtype))
+            loss = x0_loss(self.wrapper, self.scheduler, batch[shard], w[shard], cond_idx=self.cond_idx,
+                           k=k[shard], noise=noise[shard])
+            reduced = self.dist.optimizer_step(self.opt, loss, params, cfg.grad_clip)
             if self.ema is not None:
                 ema_update(self.ema, self.model, float(cfg.ema_decay))  # type: ignore[arg-type]
-            value = float(loss.detach())
+            value = float(reduced[0])  # the loss of the whole minibatch
             if not math.isfinite(value):
                 raise DmpcError(f"finetuning diverged at iteration {self.iteration + 1}, step {step}: loss is "
                                 f"{value}; lower lr or raise temperature")
@@ -639,6 +665,13 @@ class _Finetune:
                 "created_utc": self.created_utc, "saved_utc": utc_now()}
 
     def save(self) -> None:
+        """Rank 0 writes; under DDP the ranks first check that they hold the same weights and buffer."""
+        if self.dist.active:
+            self.dist.check_same("the weights and the replay buffer", distributed.tensors_digest(
+                [*self.model.state_dict().values(), *self.buffer.to_tensors().values()]))
+        self.dist.on_main(self._write)
+
+    def _write(self) -> None:
         tensors = state_tensors(self.model, "model")
         if self.ema is not None:
             tensors.update(state_tensors(self.ema, "ema"))
@@ -660,6 +693,8 @@ class _Finetune:
     def restore(self) -> None:
         path = self.out / STATE_FILE
         tensors, doc = run_state.read_state(path, STATE_FORMAT, STATE_VERSION, "finetuning state")
+        self.dist.check_same(f"the state read from {path} (is out on a shared file system?)",
+                             str(doc.get("tensors_sha256")))
         run_state.check_same_config(doc, self.cfg.model_dump(mode="json"), self.cfg.sha256(), RESUME_FREE_FIELDS,
                                     path.parent)
         try:
@@ -752,21 +787,25 @@ def finetune(cfg: FinetuneConfig | dict[str, Any]) -> FinetuneResult:
         raise DmpcError("finetune: cfg must be a FinetuneConfig")
     if cfg.resume and not (Path(cfg.out) / STATE_FILE).is_file():
         raise DmpcError(f"resume: no saved run to resume: {Path(cfg.out) / STATE_FILE} not found")
-    run = _Finetune(cfg)
+    dist = distributed.context(cfg.device)  # torchrun's world (one process outside it); nothing joined yet
+    dist.check_batch(cfg.batch_size, cfg.envs, "envs (each process rolls out at least one)")
+    run = _Finetune(cfg, dist)
     try:
-        run_state.prepare_run_folder(Path(cfg.out), state_file=STATE_FILE, owned=OWNED_FILES, resume=cfg.resume,
-                           overwrite=cfg.overwrite, what="finetuning run")
-        if cfg.resume:
-            run.restore()
-        with ProgressView(cfg.progress) as view:
-            bar = view.add("finetune", total=cfg.iterations, completed=run.iteration)
-            run.phase_bar = view.add("rollout", total=1)
-            if run.iteration >= cfg.iterations:
-                run.save()  # nothing left to do; make sure the outputs reflect the state
-            while run.iteration < cfg.iterations:
-                run.run_iteration(view)
-                run.save()
-                _report(view, bar, run.history)
+        with dist.connect("dmpc finetune"):
+            dist.on_main(lambda: run_state.prepare_run_folder(
+                Path(cfg.out), state_file=STATE_FILE, owned=OWNED_FILES, resume=cfg.resume, overwrite=cfg.overwrite,
+                what="finetuning run"))
+            if cfg.resume:
+                run.restore()
+            with ProgressView(cfg.progress and dist.is_main()) as view:
+                bar = view.add("finetune", total=cfg.iterations, completed=run.iteration)
+                run.phase_bar = view.add("rollout", total=1)
+                if run.iteration >= cfg.iterations:
+                    run.save()  # nothing left to do; make sure the outputs reflect the state
+                while run.iteration < cfg.iterations:
+                    run.run_iteration(view)
+                    run.save()
+                    _report(view, bar, run.history)
     finally:
         run.close()
     return FinetuneResult(path=Path(cfg.out), iteration=run.iteration, history=run.history, wrapper=run.wrapper,
