@@ -35,8 +35,9 @@ from dmpc.io.checkpoint import load_checkpoint
 
 TESTS = Path(__file__).resolve().parent
 
-#: the 2-process run vs the 1-process run: max |diff| of any weight (weights are O(1); measured ~3e-7 after 20
-#: AdamW steps, the float32 rounding of a gradient summed in another order, amplified by the steps)
+#: the 2-process run vs the 1-process run: max |diff| of any weight (weights are O(1); the float32 rounding of a
+#: gradient summed in another order, carried by AdamW: benchmarks/bench_distributed.py measured 4.1e-7 after 40
+#: steps of the paper-size UNet)
 WEIGHT_ATOL = 1e-5
 #: the finetuning update (4 AdamW steps, lr 1e-3, top-4 of 16 weighted): Adam divides by sqrt(v), so a parameter
 #: whose gradient is at rounding level can take a different step of up to lr; measured 1.04e-5, bound at 2.5% of
