@@ -33,6 +33,12 @@ class _Strict(BaseModel):
 class PlannerSpec(_Strict):
     """Sampler and MPC-runtime settings (the knobs of docs/runtime.md)."""
 
+    kind: Literal["diffusion_mpc", "diffusion_policy"] = Field(
+        "diffusion_mpc", description="diffusion_mpc: plan joint state-action trajectories with the task's rewards "
+                                     "and constraints; diffusion_policy: the action-only baseline (rewards logged, "
+                                     "not planned; constraints not applied)")
+    policy_checkpoint: str | None = Field(None, description="diffusion_policy: its checkpoint (a path or a shipped "
+                                                            "name); None: the task's checkpoint")
     horizon: int = Field(11, ge=1, description="H: planned steps after the current one (trajectory length H+1)")
     n_candidates: int = Field(16, ge=1, description="N: candidates sampled per plan, ranked by reward")
     scheduler: Literal["ddpm", "ddim"] = "ddpm"
@@ -89,6 +95,9 @@ class RunSpec(_Strict):
     num_envs: int = Field(1, ge=1, description="parallel envs planned in one batch")
     output_dir: str | None = None
     video: bool = False
+    video_quality: Literal["fast", "high"] = Field(
+        "fast", description="fast: 320x240 at 25 frames/s, light shadows (about 5 s per s of clip on 2 CPU cores, "
+                            "planner included); high: 640x480 at 50 frames/s, the model's full visuals (about 6x that)")
     live: bool = True
     weight_schedule: dict[str, list[tuple[float, float]]] = Field(
         default_factory=dict,
