@@ -271,7 +271,8 @@ def test_bad_launch_is_one_line_exit_2_and_leaves_the_old_run(
     assert res.returncode == 2 and res.stderr == "" and res.stdout == ""
 
 
-def test_bad_launch_of_train_reward_and_finetune(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_bad_launch_of_train_reward_finetune_and_train_policy(tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
     from test_reward_models import go2_like_dataset
 
     go2_like_dataset(tmp_path / "labels.h5")
@@ -288,6 +289,15 @@ def test_bad_launch_of_train_reward_and_finetune(tmp_path: Path, monkeypatch: py
                                                   "(each process rolls out at least one); launch at most 2 "
                                                   "processes\n"), res.stderr
     assert not (tmp_path / "ft").exists()
+    # train-policy is one process only: refused rather than run as 3 copies writing the same files
+    res = run_cli("train-policy", "--dataset", str(tmp_path / "labels.h5"), "--out", str(tmp_path / "dp"))
+    assert res.returncode == 2 and res.stderr == ("dmpc train-policy: error: train-policy is not data-parallel: "
+                                                  "launched with world size 3; run it as one process (dmpc train, "
+                                                  "train-reward and finetune run under torchrun)\n"), res.stderr
+    assert not (tmp_path / "dp").exists()
+    _launched(monkeypatch, 3, rank=1)
+    res = run_cli("train-policy", "--dataset", str(tmp_path / "labels.h5"), "--out", str(tmp_path / "dp"))
+    assert res.returncode == 2 and res.stderr == "" and not (tmp_path / "dp").exists()
 
 
 def test_rank_arithmetic(monkeypatch: pytest.MonkeyPatch) -> None:

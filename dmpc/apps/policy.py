@@ -28,6 +28,7 @@ import torch
 from pydantic import Field
 
 from dmpc import robots
+from dmpc.apps import distributed
 from dmpc.apps.progress import ProgressView
 from dmpc.device import resolve_device
 from dmpc.diffusion.denoiser import DenoiserWrapper
@@ -125,7 +126,15 @@ class PolicyTrainResult:
 
 
 def train_policy(cfg: PolicyConfig) -> PolicyTrainResult:
-    """Train a Diffusion Policy on ``cfg.dataset``; the output folder is a loadable checkpoint."""
+    """Train a Diffusion Policy on ``cfg.dataset``; the output folder is a loadable checkpoint.
+
+    One process only: under ``torchrun`` with several processes it refuses to start (they would be
+    independent copies writing the same files; :mod:`dmpc.apps.distributed` is not wired in here).
+    """
+    world = distributed.context(cfg.device).world_size
+    if world > 1:
+        raise DmpcError(f"train-policy is not data-parallel: launched with world size {world}; run it as one "
+                        "process (dmpc train, train-reward and finetune run under torchrun)")
     if not Path(cfg.dataset).is_file():
         raise DmpcError(f"dataset: file not found: {cfg.dataset}")
     out = ensure_dir(cfg.out)
