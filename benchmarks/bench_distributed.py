@@ -3,6 +3,7 @@
     python benchmarks/bench_distributed.py                        # Go2 layout, paper UNet, H=11, B=64, 40 steps
     python benchmarks/bench_distributed.py --batch-size 256 --steps 60 --dataset data/go2.h5
     python benchmarks/bench_distributed.py --json results.json
+    python benchmarks/bench_distributed.py --device auto          # two GPUs: one per rank, NCCL
 
 Every row is a fresh launch of this file as a worker (``python bench_distributed.py --worker`` for one
 process, ``python -m torch.distributed.run --standalone --nproc_per_node=2 bench_distributed.py --worker``
@@ -123,6 +124,7 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=11)
     ap.add_argument("--model-kwargs", default="{}", help="JSON; default: the paper-size UNet")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu", help="'cpu' (gloo), or 'auto' / 'cuda': one GPU per rank (NCCL)")
     ap.add_argument("--json", help="write the rows (no tensors) here")
     args = ap.parse_args()
     if args.worker:
@@ -138,7 +140,7 @@ def main() -> None:
             synthetic_dataset(Path(dataset), episodes=32, length=200, seed=args.seed)
         cfg = {"dataset": str(Path(dataset).resolve()), "horizon": args.horizon, "steps": args.steps,
                "batch_size": args.batch_size, "warmup_steps": 5, "log_every": 1, "val_every": 10 ** 9,
-               "save_every": 10 ** 9, "seed": args.seed, "device": "cpu",
+               "save_every": 10 ** 9, "seed": args.seed, "device": args.device,
                "model_kwargs": json.loads(args.model_kwargs)}
         load0 = os.getloadavg()[0]
         rows = [launch("1p_1t", 1, 1, cfg, tmp, args.warmup),
@@ -151,7 +153,7 @@ def main() -> None:
     r_loss = [abs(a - b) / max(abs(a), 1e-12) for a, b in zip(one["loss"], two["loss"], strict=True)]
     d_model, d_ema = max_abs(one["state"], two["state"], "model."), max_abs(one["state"], two["state"], "ema.")
     print(f"\nEquivalence: 2 processes x B/{2} = {args.batch_size // 2} vs 1 process x B = {args.batch_size}, "
-          f"seed {args.seed}, {args.steps} steps, H={args.horizon}, gloo on CPU\n")
+          f"seed {args.seed}, {args.steps} steps, H={args.horizon}, device {args.device}\n")
     print("| quantity | max abs diff | max rel diff | tolerance (tests) |\n|---|---|---|---|")
     print(f"| training loss, per step ({len(d_loss)} steps) | {max(d_loss):.2e} | {max(r_loss):.2e} | "
           f"rel {LOSS_RTOL:.0e} |")
@@ -159,8 +161,8 @@ def main() -> None:
     print(f"| final EMA weights | {d_ema:.2e} | - | abs {WEIGHT_ATOL:.0e} |")
     ok = max(r_loss) < LOSS_RTOL and max(d_model, d_ema) < WEIGHT_ATOL
     print(f"\nwithin tolerance: {'yes' if ok else 'NO'}")
-    print(f"\nThroughput (`dmpc train`, CPU, {os.cpu_count()} cores, load average {load0:.2f} before, {load1:.2f} "
-          f"after; shared machine: other work may take cores)\n")
+    print(f"\nThroughput (`dmpc train`, device {args.device}, {os.cpu_count()} CPU cores, load average "
+          f"{load0:.2f} before, {load1:.2f} after; shared machine: other work may take cores)\n")
     print("| processes | threads / process | global batch | per rank | steps/s | windows/s | steps/s vs 1p |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
