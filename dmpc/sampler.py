@@ -71,14 +71,17 @@ class NonFinitePlanError(NonFiniteError):
     """The model, the reward or its gradient produced NaN/inf while planning; callers fall back."""
 
 
-class RewardResult(Protocol):
-    """What a reward callable returns: ``total`` (B,) and ``terms`` name -> (B,)."""
+class RewardValues(Protocol):
+    """What the sampler needs from a reward's output: ``total`` (B,) and ``terms`` name -> (B,).
+
+    :class:`dmpc.rewards.RewardResult` (what :class:`~dmpc.rewards.CompositeReward` returns) is one.
+    """
 
     total: torch.Tensor
     terms: dict[str, torch.Tensor]
 
 
-RewardFn = Callable[[Trajectory], Any]  # returns an object satisfying RewardResult
+RewardFn = Callable[[Trajectory], Any]  # returns an object satisfying RewardValues
 WarmTail = Literal["prior", "repeat"]
 WARM_TAILS: tuple[str, ...] = ("prior", "repeat")
 GuidanceMode = Literal["x0", "universal", "paper"]
