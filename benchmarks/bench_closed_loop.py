@@ -141,7 +141,8 @@ def main() -> None:
             extra = f"posture penalty {fmt(pen, '.4f')}"
         line = (f"| {label} | {summary.stability:.0%} | {fmt(summary.measure('velocity_error'), '.1%')} | "
                 f"{fmt(summary.measure('energy_per_meter'), '.1f')} | {fmt(rear_calf_mean(data), '.3f')} | "
-                f"{summary.violation_planned_max:.1e} | {summary.violation_executed_max:.1e} | "
+                f"{summary.violation_planned_max:.1e} | {summary.violation_executed_max:.1e} "
+                f"({fmt(summary.violation_executed_settled_max, '.1e')} after 1 s) | "
                 f"{summary.plan_latency_ms_p50:.1f} / {summary.plan_latency_ms_p99:.1f} | {extra} |")
         print(line, flush=True)
         lines.append(line)

@@ -45,12 +45,12 @@ class DynamicsPlanner:
         return _Result(rows, {"home": -rows[:, :, 0:2].pow(2).sum(-1).mean(-1)})
 
 
-def _run(tmp_path: Path, planner: DynamicsPlanner) -> Any:
+def _run(tmp_path: Path, planner: DynamicsPlanner, constraints: str = "") -> Any:
     task_file = tmp_path / "pm.yaml"
     task_file.write_text("defaults: [base, _self_]\nname: pm\nrobot: point_mass\n"
                          "rewards:\n  home: {term: field_target_l2, weight: 2.0, params: {field: pos, target: 0.0}}\n"
                          "  still: {term: field_target_l2, weight: 0.5, params: {field: vel, target: 0.0}}\n"
-                         "planner: {cache_skip: 0}\n"
+                         + constraints + "planner: {cache_skip: 0}\n"
                          "env: {max_steps: 1000}\nrun: {episodes: 2, num_envs: 2, seconds: 3.0, live: false}\n")
     task = load_task(task_file)
     layout = point_mass_layout()
@@ -70,6 +70,14 @@ def test_a_plan_the_robot_cannot_follow_shows_its_error(tmp_path: Path) -> None:
     summary = _run(tmp_path, DynamicsPlanner((0.5, -0.2), bias=0.1))
     rms = summary.consistency_rms
     assert rms["pos"] == pytest.approx(0.1, rel=1e-3) and rms["vel"] < 1e-5
+
+
+def test_a_start_outside_the_set_shows_in_the_executed_violation_but_not_after_it_settles(tmp_path: Path) -> None:
+    """The robot starts at rest; the set asks for vx >= 0.2 and the plan accelerates into it within 1 s."""
+    moving = "constraints:\n  moving: {type: box, params: {field: vel, elements: [0], low: 0.2}}\n"
+    summary = _run(tmp_path, DynamicsPlanner((1.0, 0.0)), moving)
+    assert summary.violation_executed_max > 0.05
+    assert summary.violation_executed_settled_max == 0.0
 
 
 def test_contributions_weight_value_and_share(tmp_path: Path) -> None:

@@ -42,6 +42,7 @@ from dmpc.mpc.runtime import MPCController
 from dmpc.task import Task
 
 STEP_COLUMNS_HEAD = ("episode", "step", "time")
+SETTLE_S = 1.0  # executed violations are also reported from this time on (the start pose is the env's)
 
 
 @dataclass
@@ -71,6 +72,7 @@ class EpisodeSummary:
     nonfinite_plans: int  # every failed plan (NaN/inf, or a term that raised); control went on
     failures: dict[str, int] = field(default_factory=dict)  # by kind, and by kind:where (term)
     first_failure: str | None = None
+    violation_executed_settled_max: float | None = None  # executed windows starting after SETTLE_S
     unscored_windows: int = 0  # executed windows left out of reward_terms_executed (a term failed on them)
     reward_contributions: dict[str, dict[str, float | None]] = field(default_factory=dict)
     consistency_rms: dict[str, float] = field(default_factory=dict)  # state field -> planned vs executed RMS
@@ -160,6 +162,7 @@ class _Scores:
         self.executed: dict[str, list[float]] = {}
         self.viol_planned: list[float] = []
         self.viol_executed: list[float] = []
+        self.viol_executed_settled: list[float] = []
         self.unscored_windows = 0  # executed windows a term failed on (NaN or an exception): left out
         self._last: Any = None
 
@@ -175,27 +178,35 @@ class _Scores:
             self.viol_planned.append(float(self.objective.constraints.violation(plan).max()))
 
     def executed_windows(self, rows: list[np.ndarray], layout: Any, dt: float, H: int) -> None:
-        """Score executed windows of H+1 steps (stride H+1) with the task's reward and constraints."""
+        """Score executed windows of H+1 steps (stride H+1) with the task's reward and constraints.
+
+        The violation is also kept apart for the windows that start after :data:`SETTLE_S` (the
+        robot starts where the env puts it, which may lie outside a tightened set)."""
+        starts = [s for arr in rows for s in range(0, len(arr) - H, H + 1)]
         windows = [arr[s:s + H + 1] for arr in rows for s in range(0, len(arr) - H, H + 1)]
         if not windows:
             return
         tau = torch.as_tensor(np.stack(windows), dtype=torch.float32)
         try:
             out = self.objective.reward(Trajectory(tau, layout, dt))
-            scored = [(out, tau)]
+            scored = [(out, tau, starts)]
         except Exception:  # a term failed on some window: score them one by one, leave the failing ones out
             scored = []
-            for w in tau:
+            for w, s in zip(tau, starts, strict=True):
                 try:
-                    scored.append((self.objective.reward(Trajectory(w[None], layout, dt)), w[None]))
+                    scored.append((self.objective.reward(Trajectory(w[None], layout, dt)), w[None], [s]))
                 except Exception:
                     self.unscored_windows += 1
-        for out, _ in scored:
+        for out, _, _ in scored:
             for name, value in out.terms.items():
                 self.executed.setdefault(name, []).extend(value.detach().float().tolist())
         if self.objective.constraints is not None and scored:
-            kept = torch.cat([w for _, w in scored])
-            self.viol_executed.append(float(self.objective.constraints.violation(kept).max()))
+            kept = torch.cat([w for _, w, _ in scored])
+            viol = self.objective.constraints.violation(kept).detach().float()
+            self.viol_executed.append(float(viol.max()))
+            settled = torch.tensor([s * dt >= SETTLE_S for _, _, ss in scored for s in ss])
+            if settled.any():
+                self.viol_executed_settled.append(float(viol[settled].max()))
 
 
 class _Pacer:
@@ -445,6 +456,7 @@ def _summarize(run: _Run) -> EpisodeSummary:
         term_fields=term_fields(run.planner.objective, run.planner.layout, H + 1, dt),
         violation_planned_max=float(max(scores.viol_planned, default=0.0)),
         violation_executed_max=float(max(scores.viol_executed, default=0.0)),
+        violation_executed_settled_max=max(scores.viol_executed_settled, default=None),
         plan_latency_ms_p50=p50, plan_latency_ms_p99=p99,
         plan_latency_warm_ms_p50=float(np.percentile(warm, 50)) if warm else None,
         plan_latency_warm_ms_p99=float(np.percentile(warm, 99)) if warm else None,

@@ -94,6 +94,8 @@ def print_summary(summary: Any, out: Path, robot: str = "go2") -> None:
         table.add_row(f"plan vs executed RMS: {f} (read by {terms})", f"{s.consistency_rms[f]:.4g}")
     table.add_row("constraint violation max (planned / executed)",
                   f"{s.violation_planned_max:.2e} / {s.violation_executed_max:.2e}")
+    if s.violation_executed_settled_max is not None:
+        table.add_row("  executed, after the first second", f"{s.violation_executed_settled_max:.2e}")
     table.add_row("plan latency p50 / p99 (ms)", f"{s.plan_latency_ms_p50:.1f} / {s.plan_latency_ms_p99:.1f}")
     if s.plan_latency_warm_ms_p50 is not None and s.plan_latency_warm_ms_p99 is not None:
         table.add_row("  warm-started plans only (ms)",
