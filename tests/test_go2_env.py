@@ -226,14 +226,16 @@ def test_randomization_samples_lie_in_ranges() -> None:
     lat = np.array([d.latency_s for d in draws])
     assert mass.min() >= 1.0 and mass.max() <= 3.0
     assert np.all(np.abs(com) <= np.array([0.2, 0.1, 0.05]))
-    assert fric.min() >= FRICTION_FLOOR and fric.max() <= 2.0
+    contact = np.array([d.contact_friction for d in draws])
+    assert fric.min() >= 0.0 and fric.max() <= 2.0 and fric.min() < FRICTION_FLOOR  # isaac_average: no floor
+    np.testing.assert_allclose(contact, (fric + 1.0) / 2.0)
     assert init.min() >= 0.5 and init.max() <= 1.5 and init.shape == (300, 12)
     assert strength.min() >= 0.9 and strength.max() <= 1.1
     assert lat.min() >= 0.005 and lat.max() <= 0.045
     for arr in (mass, com[:, 0], fric, lat):  # really random, not constant
         assert np.ptp(arr) > 0.3 * (arr.max() - arr.min() + 1e-12)
     off = R.sample(RandomizationConfig(enabled=False), rng)
-    assert off.added_mass == 0.0 and off.friction == 1.0 and off.latency_s == 0.0
+    assert off.added_mass == 0.0 and off.friction == 1.0 and off.contact_friction == 1.0 and off.latency_s == 0.0
 
 
 def test_randomization_is_applied_to_the_model() -> None:
@@ -245,7 +247,9 @@ def test_randomization_is_applied_to_the_model() -> None:
         m = env.model
         assert abs(m.body_mass[trunk] - (6.921 + p.added_mass)) < 1e-9
         np.testing.assert_allclose(m.body_ipos[trunk], env._nominal_model.body_ipos + p.com_offset)
-        assert np.all(m.geom_friction[:, 0] == p.friction)
+        robot = m.geom_group == 1
+        assert np.all(m.geom_friction[robot, 0] == p.contact_friction)
+        assert np.all(m.geom_friction[m.geom_group == 0, 0] == 1.0)  # the ground's material
         expected_q = np.clip(C.NOMINAL_Q * p.init_joint_scale, C.JOINT_LOWER, C.JOINT_UPPER)
         np.testing.assert_allclose(info["state"][12:24], expected_q, atol=1e-9)
         assert env._delay == round(p.latency_s / env.config.sim_dt)
@@ -271,13 +275,15 @@ def test_inverted_or_empty_ranges_are_refused() -> None:
 
 
 def test_friction_guard() -> None:
-    cfg = RandomizationConfig(enabled=True, friction=(0.0, 0.0 + FRICTION_FLOOR))
+    eff = {"enabled": True, "friction_model": "effective"}
+    cfg = RandomizationConfig(**eff, friction=(0.0, 0.0 + FRICTION_FLOOR))
     rng = np.random.default_rng(0)
     assert all(R.sample(cfg, rng).friction == FRICTION_FLOOR for _ in range(20))
-    cfg = RandomizationConfig(enabled=True, friction=(0.0, 0.2))
+    cfg = RandomizationConfig(**eff, friction=(0.0, 0.2))
     assert min(R.sample(cfg, rng).friction for _ in range(200)) >= FRICTION_FLOOR
     with pytest.raises(DmpcError, match="randomization.friction.*floor"):
-        RandomizationConfig(friction=(0.0, 0.01))
+        RandomizationConfig(friction_model="effective", friction=(0.0, 0.01))
+    RandomizationConfig(friction=(0.0, 0.01))  # isaac_average: the robot material may be 0 (contact 0.5)
     with pytest.raises(DmpcError, match="friction"):
         Go2Config(friction=0.0)
 

@@ -32,8 +32,12 @@ JOINT_NAMES: tuple[str, ...] = tuple(f"{leg}_{kind}" for leg in LEGS for kind in
 FOOT_NAMES: tuple[str, ...] = tuple(f"{leg}_foot" for leg in LEGS)
 NUM_JOINTS = 12
 
-# Geoms whose contact with the ground ends an episode (a fall): trunk, head, hips and thighs.
-FALL_GEOMS: tuple[str, ...] = ("trunk", "head") + tuple(f"{leg}_{k}" for leg in LEGS for k in ("hip", "thigh"))
+# Geoms of the trunk body (the legged_gym family's "base"): ground contact there is the base-contact fall.
+BASE_GEOMS: tuple[str, ...] = ("trunk", "head")
+# Geoms whose contact with the ground is a fall under the strict criterion: trunk, head, hips and thighs.
+FALL_GEOMS: tuple[str, ...] = BASE_GEOMS + tuple(f"{leg}_{k}" for leg in LEGS for k in ("hip", "thigh"))
+BASE_CONTACT_FORCE = 1.0  # N, net ground force on the trunk body above which it counts as a base contact
+BASE_CONTACT_MAX_ROLL = 3.0  # rad, |roll| or |pitch| beyond which the base-contact criterion also falls
 
 # Nominal standing pose (legged_gym / unitree_rl_gym Go2 default joint angles).
 NOMINAL_Q = np.array(
@@ -63,6 +67,13 @@ THIGH_LENGTH = 0.213
 CALF_LENGTH = 0.213
 FOOT_RADIUS = 0.022
 TOTAL_MASS = 15.017  # kg, from the MJCF (6.921 + 4 x 2.024)
+TRUNK_MASS = 6.921  # kg
+TRUNK_COM = (0.021112, 0.0, -0.005366)  # m, trunk centre of mass in the trunk frame (MJCF inertial pos)
+# Trunk envelope (trunk frame, m): bounding box of the trunk box, the head and the four hip motor housings
+# at zero joint angles (x: rear hip housing -0.1934 - 0.046 .. head front 0.285 + 0.05; y: +-(0.0465 + 0.08
+# + 0.02); z: trunk box bottom -0.057 .. head top 0.01 + 0.05). A randomized CoM must stay inside it.
+TRUNK_ENVELOPE = ((-0.2394, -0.1465, -0.057), (0.335, 0.1465, 0.06))
+TRUNK_HALF_WIDTH = 0.04675  # m, half the trunk box's width (its side faces, where the pendulum strikes)
 
 DEFAULT_KP = 40.0
 DEFAULT_KD = 1.0

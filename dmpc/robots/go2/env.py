@@ -19,8 +19,25 @@ the ground under the trunk), ``base_pos`` (3, world), ``base_quat`` (4, w x y z)
 (3, body frame), ``base_ang_vel`` (3, body frame), ``joint_torque`` (12, N m, mean over the step's
 substeps), ``foot_pos`` (4x3, world), ``foot_contact`` (4 bool), ``mech_power`` (W, mean over the
 substeps of sum_j |tau_j qdot_j|), ``command`` (3), ``time`` (s), ``domain`` (the episode's
-randomized parameters). ``foot_contact`` and the contact-based fall test use the contacts MuJoCo found
-at the start of the step's last substep (one substep old); positions and velocities are current.
+randomized parameters, :meth:`~dmpc.robots.go2.randomization.DomainParams.as_dict`: ``added_mass``,
+``com_offset`` (3), ``friction`` (the sample), ``ground_friction``, ``contact_friction`` (what the
+contacts use), ``init_joint_scale`` (12), ``motor_strength`` (12), ``latency_s``; a privileged
+demonstrator may read them), ``base_mass`` (kg, the trunk's mass this episode) and the fall flags:
+
+* ``fall_strict``: the strict criterion at this step -- trunk lower than ``min_base_height``, tilt beyond
+  ``max_tilt``, or ground contact of the trunk, head, a hip or a thigh (``terminate_on_contact``);
+* ``base_contact`` / ``base_contact_force``: the net ground force on the trunk body (trunk box and
+  head) exceeds 1 N / its norm in N;
+* ``fall_base_contact``: the legged_gym family's criterion -- ``base_contact``, or |roll| or |pitch|
+  beyond 3 rad.
+
+Non-finite physics counts as a fall under both. ``fall_criterion`` (``strict`` by default) picks the one
+that terminates the episode; under ``base_contact`` an episode goes on after a strict fall, so a run
+can count falls both ways (a strict fall: ``fall_strict`` at any step). With ``impact`` configured,
+``impact_released``, ``impact_struck`` (bools), ``impact_bob_speed`` (m/s, now) and
+``impact_strike_speed`` (m/s at the first touch, NaN before) describe the pendulum.
+``foot_contact`` and the contact-based fall tests use the contacts MuJoCo found at the start of the
+step's last substep (one substep old); positions and velocities are current.
 
 A dataset row for step t is ``concat(info_t["state"], a_t)`` where ``a_t`` is the action then sent to
 ``step`` (which equals ``info_{t+1}["action"]``).
@@ -42,6 +59,7 @@ from dmpc.robots.go2 import constants as C
 from dmpc.robots.go2 import randomization as R
 from dmpc.robots.go2.randomization import RandomizationConfig, Range, StrictModel
 
+GRAVITY = 9.81
 Vec3 = tuple[float, float, float]
 Segment = tuple[float, float, float, float]  # (duration_s, vx, vy, yaw_rate)
 
@@ -123,6 +141,63 @@ class PushConfig(StrictModel):
         return sorted(value)
 
 
+def pendulum_fall_time(angle_deg: float, length: float, g: float = GRAVITY) -> float:
+    """Seconds a simple pendulum released at rest at ``angle_deg`` from the vertical takes to reach the
+    bottom: ``sqrt(L / g) * K(sin(theta / 2))`` (complete elliptic integral of the first kind, by the
+    arithmetic-geometric mean)."""
+    k = math.sin(math.radians(angle_deg) / 2.0)
+    a, b = 1.0, math.sqrt(1.0 - k * k)
+    for _ in range(30):
+        a, b = 0.5 * (a + b), math.sqrt(a * b)
+    return math.sqrt(length / g) * math.pi / (2.0 * a)
+
+
+class ImpactConfig(StrictModel):
+    """A pendulum that strikes the trunk once (the paper's balancing test): a point mass ``mass`` kg on a
+    massless rod of ``length`` m, released at rest ``angle_deg`` from the vertical, reaches its lowest
+    point -- level with the trunk, touching its ``side`` face -- at ``time_s``; at the strike it moves at
+    ``sqrt(2 g L (1 - cos angle))`` (3.21 m/s at 60 deg, 4.54 m/s at 90 deg for L = 1.2 m).
+
+    A real MuJoCo body: a mocap pivot, a hinge and a sphere of radius ``radius`` (colliding with the
+    robot only). It is released ``pendulum_fall_time(angle_deg, length)`` before ``time_s``, with its
+    pivot placed where the trunk will be at ``time_s`` if it keeps its current planar velocity and yaw
+    rate. ``collide_s`` after the first touch the bob stops colliding (one strike per episode).
+    """
+
+    section: ClassVar[str] = "impact"
+
+    angle_deg: float = pydantic.Field(90.0, gt=0.0, lt=180.0)
+    side: Literal["left", "right"] = "left"
+    mass: float = pydantic.Field(3.8, gt=0.0)  # kg
+    length: float = pydantic.Field(1.2, gt=0.0, le=5.0)  # m
+    radius: float = pydantic.Field(0.05, gt=0.0, le=0.2)  # m, the bob's collision sphere
+    collide_s: float = pydantic.Field(0.5, gt=0.0)
+    time_s: float = 3.0  # s since reset, the strike
+
+    @pydantic.field_validator("time_s")
+    @classmethod
+    def _time(cls, value: float, info: pydantic.ValidationInfo) -> float:
+        angle, length = info.data.get("angle_deg"), info.data.get("length")
+        if angle is None or length is None:  # their own error is reported
+            return value
+        fall = pendulum_fall_time(angle, length)
+        if not value >= fall:
+            raise PydanticCustomError(
+                "time", "the strike at {t} s needs a release {f:.3f} s earlier, before the episode starts",
+                {"t": value, "f": fall},
+            )
+        return value
+
+    @property
+    def strike_speed(self) -> float:
+        """m/s of the bob at its lowest point, from 1/2 m v^2 = m g L (1 - cos angle)."""
+        return math.sqrt(2.0 * GRAVITY * self.length * (1.0 - math.cos(math.radians(self.angle_deg))))
+
+    @property
+    def release_s(self) -> float:
+        return self.time_s - pendulum_fall_time(self.angle_deg, self.length)
+
+
 class Go2Config(StrictModel):
     """Everything that defines a Go2 env. Unknown keys are refused (extra='forbid')."""
 
@@ -146,7 +221,9 @@ class Go2Config(StrictModel):
     randomization: RandomizationConfig = RandomizationConfig()
     min_base_height: float = pydantic.Field(0.10, ge=0.0)  # fall if the trunk gets lower (m above ground)
     max_tilt: float = pydantic.Field(1.0, gt=0.0, le=math.pi)  # fall if the trunk tilts more (rad)
-    terminate_on_contact: bool = True  # fall if trunk, head, a hip or a thigh touches the ground
+    terminate_on_contact: bool = True  # strict criterion: fall if trunk, head, a hip or a thigh touches the ground
+    fall_criterion: Literal["strict", "base_contact"] = "strict"  # which fall terminates (both are in info)
+    impact: ImpactConfig | None = None  # a pendulum strike (the paper's balancing test)
     tracking_sigma: float = pydantic.Field(0.25, gt=0.0)
     reward_lin: float = 1.0
     reward_yaw: float = 0.5
@@ -240,7 +317,29 @@ def build_model(config: Go2Config | None = None) -> mujoco.MjModel:
             name="rough", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="rough", pos=[5.0, 0.0, 0.0],
             material="terrain", **ground,
         )
+    if cfg.impact is not None:
+        _add_pendulum(spec, cfg.impact)
     return spec.compile()
+
+
+PARK_Z = -20.0  # m, where the pendulum waits before its release (below the floor; it collides with nothing)
+
+
+def _add_pendulum(spec: mujoco.MjSpec, imp: ImpactConfig) -> None:
+    """Mocap pivot -> hinge about the pivot's x axis -> point mass at (0, 0, -length), sphere geom."""
+    pivot = spec.worldbody.add_body(name="impact_pivot", mocap=True, pos=[0.0, 0.0, PARK_Z])
+    link = pivot.add_body(name="impact_bob", pos=[0.0, 0.0, 0.0])
+    link.add_joint(name="impact", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[1.0, 0.0, 0.0], damping=0.0,
+                   armature=0.0)
+    link.mass = imp.mass
+    link.ipos = [0.0, 0.0, -imp.length]
+    link.inertia = [1e-6, 1e-6, 1e-6]  # a point mass: all the kinetic energy is translational
+    link.explicitinertial = True
+    link.add_geom(name="impact_bob", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[imp.radius, 0.0, 0.0],
+                  pos=[0.0, 0.0, -imp.length], contype=0, conaffinity=1, group=2, condim=3, rgba=[0.8, 0.2, 0.1, 1])
+    link.add_geom(name="impact_rod", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.006, 0.0, 0.0],
+                  fromto=[0.0, 0.0, 0.0, 0.0, 0.0, -imp.length + imp.radius], contype=0, conaffinity=0,
+                  group=2, rgba=[0.3, 0.3, 0.3, 1])
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
@@ -293,6 +392,18 @@ class Go2Env(gymnasium.Env):
         self._is_ground = m.geom_group == 0
         self._is_fall = np.zeros(m.ngeom, dtype=bool)
         self._is_fall[[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in C.FALL_GEOMS]] = True
+        self._is_base = np.zeros(m.ngeom, dtype=bool)
+        self._is_base[[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in C.BASE_GEOMS]] = True
+        self._force6 = np.zeros(6)
+        self._flags: dict[str, Any] = {}
+        self._imp_joint = self._imp_geom = self._imp_mocap = -1
+        if cfg.impact is not None:
+            jnt = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "impact")
+            self._imp_qpos, self._imp_qvel = int(m.jnt_qposadr[jnt]), int(m.jnt_dofadr[jnt])
+            self._imp_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "impact_bob")
+            self._imp_mocap = int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "impact_pivot")])
+            self._imp_conaffinity = int(m.geom_conaffinity[self._imp_geom])
+        self._imp_state: dict[str, Any] = {}
         self._ray_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)
         self._ray_geomid = np.zeros(1, dtype=np.int32)
         self._limits = np.asarray(C.TORQUE_LIMITS)
@@ -344,7 +455,8 @@ class Go2Env(gymnasium.Env):
         q0 = np.clip(C.NOMINAL_Q * self.params.init_joint_scale, C.JOINT_LOWER, C.JOINT_UPPER)
         d.qpos[:3] = 0.0
         d.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
-        d.qpos[7:] = q0
+        d.qpos[7:19] = q0
+        self._reset_impact()
         mujoco.mj_kinematics(m, d)
         lift = -np.inf
         for site in self._foot_sites:
@@ -394,16 +506,21 @@ class Go2Env(gymnasium.Env):
         power_sum = 0.0
         push_times = cfg.push.times_s
         buffered = self._delay > 0
+        impact = self._imp_state if cfg.impact is not None and not self._imp_state["done"] else None
         for _ in range(self._decimation):
             if self._push_next < len(push_times) and d.time >= push_times[self._push_next] - 1e-9:
                 self._apply_push()
                 self._push_next += 1
-            qd = qvel[6:]
-            tau = np.minimum(np.maximum(kp_t * (target - qpos[7:]) - kd_g * qd, lo), hi)
+            if impact is not None:
+                self._impact_before_substep()
+            qd = qvel[6:18]
+            tau = np.minimum(np.maximum(kp_t * (target - qpos[7:19]) - kd_g * qd, lo), hi)
             ctrl[:] = tau
             torque_sum += tau
             power_sum += float(np.dot(np.abs(tau), np.abs(qd)))
             mujoco.mj_step(m, d)
+            if impact is not None:
+                self._impact_after_substep()
             if buffered:
                 self._buf_ptr = (self._buf_ptr + 1) % self._buf.shape[0]
                 self._write_proprio(self._buf[self._buf_ptr])
@@ -418,7 +535,7 @@ class Go2Env(gymnasium.Env):
 
         obs = self._obs()
         info = self._info(a)
-        terminated = self._fallen(info)
+        terminated = bool(info["fall_strict"] if cfg.fall_criterion == "strict" else info["fall_base_contact"])
         truncated = (not terminated) and self._steps >= cfg.max_steps
         reward = 0.0 if terminated else self._reward(info)
         self._needs_reset = terminated or truncated
@@ -447,6 +564,58 @@ class Go2Env(gymnasium.Env):
         self.data.qvel[0] += p.speed * dx
         self.data.qvel[1] += p.speed * dy
 
+    # -- pendulum impact ---------------------------------------------------------------------------
+    def _reset_impact(self) -> None:
+        imp = self.config.impact
+        if imp is None:
+            return
+        m, d = self.model, self.data
+        m.geom_conaffinity[self._imp_geom] = self._imp_conaffinity
+        d.mocap_pos[self._imp_mocap] = (0.0, 0.0, PARK_Z)
+        d.mocap_quat[self._imp_mocap] = (1.0, 0.0, 0.0, 0.0)
+        self._imp_angle = math.radians(imp.angle_deg) * (1.0 if imp.side == "left" else -1.0)
+        d.qpos[self._imp_qpos] = self._imp_angle
+        d.qvel[self._imp_qvel] = 0.0
+        self._imp_state = {"released": False, "struck": False, "strike_speed": float("nan"), "strike_time": None,
+                           "done": False, "pivot": None}
+
+    def _impact_before_substep(self) -> None:
+        imp, d, st = self.config.impact, self.data, self._imp_state
+        assert imp is not None
+        if not st["released"]:
+            if d.time < imp.release_s - 1e-9:  # held at its release angle, parked out of the way
+                d.qpos[self._imp_qpos], d.qvel[self._imp_qvel] = self._imp_angle, 0.0
+                return
+            # release: put the pivot above where the trunk will be at the strike (current planar velocity
+            # and yaw rate extrapolated), level with the trunk, the bob's lowest point 2 cm into its side face
+            fall = imp.time_s - d.time
+            w, x, y, z = d.qpos[3:7]
+            yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) + float(d.qvel[5]) * fall
+            pos = d.qpos[0:3] + np.array([d.qvel[0] * fall, d.qvel[1] * fall, 0.0])
+            sign = 1.0 if imp.side == "left" else -1.0
+            reach = C.TRUNK_HALF_WIDTH + imp.radius - 0.02
+            pivot = pos + np.array([-math.sin(yaw), math.cos(yaw), 0.0]) * sign * reach
+            pivot[2] = pos[2] + imp.length
+            d.mocap_pos[self._imp_mocap] = pivot
+            d.mocap_quat[self._imp_mocap] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+            d.qpos[self._imp_qpos], d.qvel[self._imp_qvel] = self._imp_angle, 0.0
+            st["released"], st["pivot"] = True, pivot
+        st["speed_before"] = abs(float(d.qvel[self._imp_qvel])) * imp.length
+
+    def _impact_after_substep(self) -> None:
+        imp, m, d, st = self.config.impact, self.model, self.data, self._imp_state
+        assert imp is not None
+        if not st["released"]:
+            return
+        if not st["struck"]:
+            n = d.ncon
+            if n and bool(np.any(d.contact.geom[:n] == self._imp_geom)):
+                st["struck"], st["strike_time"] = True, float(d.time)
+                st["strike_speed"] = st["speed_before"]  # the speed the touch started with
+        elif d.time >= st["strike_time"] + imp.collide_s - 1e-9:
+            m.geom_conaffinity[self._imp_geom] = 0  # one strike per episode
+            st["done"] = True
+
     def _rot(self) -> np.ndarray:
         return _quat_to_mat(self.data.qpos[3:7])
 
@@ -458,8 +627,8 @@ class Go2Env(gymnasium.Env):
         row[3] = -2.0 * (x * z - w * y)
         row[4] = -2.0 * (y * z + w * x)
         row[5] = -(1.0 - 2.0 * (x * x + y * y))
-        row[6:18] = d.qpos[7:]
-        row[18:30] = d.qvel[6:]
+        row[6:18] = d.qpos[7:19]
+        row[18:30] = d.qvel[6:18]
 
     def _obs(self) -> np.ndarray:
         delayed = self._buf[(self._buf_ptr - self._delay) % self._buf.shape[0]]
@@ -472,34 +641,53 @@ class Go2Env(gymnasium.Env):
                              self._ray_geomid)
         return float(point[2] - dist) if dist >= 0 else 0.0
 
-    def _contacts(self) -> tuple[np.ndarray, bool]:
-        d = self.data
+    def _contacts(self) -> tuple[np.ndarray, bool, float]:
+        """Feet in ground contact (4,), whether a strict-fall geom touches the ground, and the norm (N)
+        of the net ground force on the trunk body."""
+        m, d = self.model, self.data
         feet = np.zeros(4, dtype=bool)
         if d.ncon == 0:
-            return feet, False
+            return feet, False, 0.0
         g = d.contact.geom[: d.ncon]
         g1, g2 = g[:, 0], g[:, 1]
         on_ground = self._is_ground[g1] | self._is_ground[g2]
-        other = np.where(self._is_ground[g1], g2, g1)[on_ground]
+        other_all = np.where(self._is_ground[g1], g2, g1)
+        other = other_all[on_ground]
         idx = self._foot_of_geom[other]
         feet[idx[idx >= 0]] = True
-        return feet, bool(self._is_fall[other].any())
+        base_force = 0.0
+        base_idx = np.flatnonzero(on_ground & self._is_base[other_all])
+        if base_idx.size:
+            net = np.zeros(3)
+            for k in base_idx:
+                mujoco.mj_contactForce(m, d, int(k), self._force6)
+                f = d.contact.frame[k].reshape(3, 3).T @ self._force6[:3]  # contact frame -> world
+                net += f if self._is_ground[g2[k]] else -f  # same sign for every contact: the norm counts
+            base_force = float(np.linalg.norm(net))
+        return feet, bool(self._is_fall[other].any()), base_force
 
     def _info(self, action: np.ndarray) -> dict[str, Any]:
-        d = self.data
+        cfg, d = self.config, self.data
         rot = self._rot()
         lin_b = rot.T @ d.qvel[0:3]
         ang_b = d.qvel[3:6].copy()
         grav = -rot[2, :]
-        q, qd = d.qpos[7:].copy(), d.qvel[6:].copy()
+        q, qd = d.qpos[7:19].copy(), d.qvel[6:18].copy()
         state = np.concatenate([lin_b, ang_b, grav, self._command, q, qd, self._prev_action])
-        feet, fall_contact = self._contacts()
-        self._fall_contact = fall_contact
+        feet, fall_contact, base_force = self._contacts()
         base = d.qpos[0:3].copy()
-        return {
+        height = float(base[2] - self._ground_height(base))
+        finite = bool(np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+        strict = (not finite or height < cfg.min_base_height or grav[2] > -math.cos(cfg.max_tilt)
+                  or (cfg.terminate_on_contact and fall_contact))
+        base_contact = base_force > C.BASE_CONTACT_FORCE
+        roll = math.atan2(rot[2, 1], rot[2, 2])
+        pitch = math.asin(max(-1.0, min(1.0, -rot[2, 0])))
+        upside = max(abs(roll), abs(pitch)) > C.BASE_CONTACT_MAX_ROLL
+        info = {
             "state": state,
             "action": np.array(action, dtype=np.float64),
-            "base_height": float(base[2] - self._ground_height(base)),
+            "base_height": height,
             "base_pos": base,
             "base_quat": d.qpos[3:7].copy(),
             "base_lin_vel": lin_b,
@@ -511,17 +699,19 @@ class Go2Env(gymnasium.Env):
             "command": self._command.copy(),
             "time": float(d.time),
             "domain": self.params.as_dict(),
+            "base_mass": float(self.model.body_mass[self._trunk]),
+            "fall_strict": bool(strict),
+            "base_contact": bool(base_contact),
+            "base_contact_force": base_force,
+            "fall_base_contact": bool(not finite or base_contact or upside),
         }
-
-    def _fallen(self, info: dict[str, Any]) -> bool:
-        cfg = self.config
-        if not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))):
-            return True
-        if info["base_height"] < cfg.min_base_height:
-            return True
-        if info["state"][8] > -math.cos(cfg.max_tilt):  # gravity z in the body frame
-            return True
-        return bool(cfg.terminate_on_contact and self._fall_contact)
+        if cfg.impact is not None:
+            st = self._imp_state
+            info["impact_released"] = bool(st["released"])
+            info["impact_struck"] = bool(st["struck"])
+            info["impact_bob_speed"] = abs(float(d.qvel[self._imp_qvel])) * cfg.impact.length
+            info["impact_strike_speed"] = float(st["strike_speed"])
+        return info
 
     def _reward(self, info: dict[str, Any]) -> float:
         cfg = self.config

@@ -22,7 +22,9 @@
   Collision filtering: robot geoms have contype 1 / conaffinity 0 and the ground has contype 0 /
   conaffinity 1, so the robot collides with the ground (and terrain) but never with itself.
   Geom groups: ground and terrain are group 0, every robot geom group 1 (the env's height ray only
-  sees group 0). Terrain (slope, rough hfield) is added in code by dmpc.robots.go2.env.build_model.
+  sees group 0). Every robot geom has priority 1 and the ground 0, so a robot-ground contact uses the
+  robot geom's friction, solref and solimp as they are (no mixing): the env writes the episode's
+  contact friction into the robot geoms (dmpc/robots/go2/randomization.py). Terrain (slope, rough hfield) is added in code by dmpc.robots.go2.env.build_model.
 -->
 <mujoco model="go2">
   <compiler angle="radian" autolimits="true"/>
@@ -49,7 +51,7 @@
     <default class="go2">
       <joint type="hinge" armature="0.01" damping="0.1"/>
       <motor gear="1"/>
-      <geom contype="1" conaffinity="0" condim="3" group="1" friction="1 0.005 0.0001" material="body"/>
+      <geom contype="1" conaffinity="0" condim="3" group="1" priority="1" friction="1 0.005 0.0001" material="body"/>
       <default class="hip">
         <joint axis="1 0 0" range="-1.0472 1.0472"/>
       </default>
