@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
 from dmpc.errors import DmpcError
 from dmpc.robots.go2 import constants as C
 from dmpc.robots.go2.demonstrator import (
+    LEGS_COM,
     BatchedDemonstrator,
     Demonstrator,
     leg_fk,
@@ -108,3 +110,64 @@ def test_sampled_params_are_accepted_and_actions_bounded() -> None:
     obs, info = env.reset(seed=0)
     a = demo.act(obs, info)
     assert a.shape == (12,) and a.dtype == np.float32 and np.all(np.abs(a) <= env.config.action_clip)
+
+
+# -- privileged inputs --------------------------------------------------------------------------------
+
+
+def test_privileged_parameters_reach_the_demonstrator() -> None:
+    env = Go2Env(randomization={"enabled": True})
+    demo = Demonstrator(env.config)
+    obs, info = env.reset(seed=4)
+    demo.reset(0)
+    demo.act(obs, info)
+    p, plant = env.params, demo.plant
+    assert plant is not None
+    assert plant.mass == pytest.approx(C.TOTAL_MASS + p.added_mass)
+    assert plant.friction == p.contact_friction != p.friction  # isaac_average: the contact value, not the sample
+    np.testing.assert_allclose(plant.strength, p.motor_strength)
+    trunk = C.TRUNK_MASS + p.added_mass
+    legs = C.TOTAL_MASS - C.TRUNK_MASS
+    com_trunk = (np.asarray(plant.com) * plant.mass - legs * np.asarray(LEGS_COM)) / trunk
+    np.testing.assert_allclose(com_trunk - np.asarray(C.TRUNK_COM), p.com_offset, atol=1e-12)
+    # the true whole-body CoM of the randomized model, at the nominal pose
+    m, d = env.model, env.data
+    d.qpos[:3], d.qpos[3:7], d.qpos[7:19] = 0.0, (1, 0, 0, 0), C.NOMINAL_Q
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    np.testing.assert_allclose(d.subtree_com[env._trunk], plant.com, atol=2e-4)
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("added_mass", 3.0), ("com_offset", np.array([0.15, -0.08, 0.0])), ("contact_friction", 0.5),
+     ("motor_strength", np.full(12, 0.9))],
+)
+def test_each_privileged_parameter_changes_the_action(key: str, value: object) -> None:
+    """The same state sequence (a push makes the friction limit bind), the nominal robot vs one changed
+    parameter: the demonstrator acts differently."""
+    env = Go2Env(command={"value": (0.7, 0.0, 0.0)}, push={"times_s": [0.2], "speed": 1.0, "direction": [0.0, 1.0]})
+    obs, info = env.reset(seed=0)
+    a = Demonstrator(env.config)
+    b = Demonstrator(env.config)
+    a.reset(0)
+    b.reset(0)
+    gap = 0.0
+    for _ in range(30):
+        changed = {**info, "domain": {**info["domain"], key: value}}
+        act_a, act_b = a.act(obs, info), b.act(obs, changed)
+        gap = max(gap, float(np.abs(act_a - act_b).max()))
+        obs, *_, info = env.step(act_a)
+    assert gap > 0.05
+
+
+def test_batched_demonstrator_forwards_the_domain() -> None:
+    vec = Go2VecEnv(2, randomization={"enabled": True})
+    demos = BatchedDemonstrator(2, vec.config)
+    obs, infos = vec.reset(seed=7)
+    demos.reset(seeds=[0, 1])
+    demos.act(obs, infos)
+    for i, (env, demo) in enumerate(zip(vec.envs, demos.demos, strict=True)):
+        assert demo.plant is not None and demo.plant.friction == env.params.contact_friction, i
+        assert demo.plant.mass == pytest.approx(C.TOTAL_MASS + env.params.added_mass)
+        np.testing.assert_allclose(demo.plant.strength, env.params.motor_strength)

@@ -22,7 +22,25 @@ How it walks
   thigh touches the ground), footholds shift back, and the swing height is capped so the leg keeps
   ``min_leg`` m of length (else the calf hits its joint limit).
 * The height and the command are ramped (0.25 m/s; 2 m/s^2, 4 rad/s^2) so a fresh episode first
-  settles to its height, then accelerates.
+  settles to its height, then accelerates; the first 0.06 s after reset all four legs are in stance.
+
+Privileged inputs (a teacher may know what the env randomized)
+--------------------------------------------------------------
+``act(obs, info)`` reads, besides ``obs`` (command) and ``info["base_lin_vel"]``/``["base_height"]``:
+
+* ``info["domain"]`` -> :class:`Plant` (once per episode): the total mass (weight feedforward), the
+  whole-body centre of mass (the wrench is split about it, and the nominal footholds move with its
+  horizontal shift so the trot's support lines pass under it; a forward shift also raises the base
+  height until the knees clear the ground), the contact friction (horizontal foot forces are clipped
+  to ``min(0.6, 0.7 mu)`` of the normal force) and the per-joint motor strength (the feedforward
+  torque is divided by it, so the PD delivers what was meant).
+* ``info["state"]``: attitude, angular velocity and joint angles now, not the latency-delayed
+  observation.
+* ``info["foot_contact"]``: the wrench is split only over stance feet that have touched down, and a
+  stance foot that has not touched down yet (a late touchdown, a leg left short by the randomized
+  initial pose) reaches further down at 0.4 m/s, up to 8 cm (the extension fades once it has touched).
+
+Without those keys (a plain gymnasium info) it drives the nominal robot from the observation.
 
 Diversity knobs (``reset(..., base_height=, step_height=, gait_freq=, duty=, stance_width=,
 foot_x_offset=, action_noise=)``) let a data collector vary the gait per episode;
@@ -49,6 +67,11 @@ PHASE_OFFSETS = np.array([0.0, 0.5, 0.5, 0.0])  # FR, FL, RR, RL: diagonal pairs
 # ground, by base height (computed with leg_ik; the knee drops as a crouched foot reaches forward).
 KNEE_H = (0.18, 0.20, 0.22, 0.25, 0.27, 0.30)
 KNEE_XMAX = (0.02, 0.035, 0.052, 0.095, 0.152, 0.30)
+# Centre of mass of the four legs together at the nominal pose, trunk frame (m; from go2.xml: 8.096 kg).
+LEGS_COM = (-0.0241, 0.0, -0.0276)
+NOMINAL_COM = (
+    (C.TRUNK_MASS * np.asarray(C.TRUNK_COM) + (C.TOTAL_MASS - C.TRUNK_MASS) * np.asarray(LEGS_COM)) / C.TOTAL_MASS
+)
 
 
 @dataclass(frozen=True)
@@ -59,14 +82,14 @@ class Gains:
     height_kd: float = 120.0  # N s/m, vertical velocity damping
     height_ki: float = 0.5  # 1/s, integrator on the height error (m of extra leg extension)
     height_int_max: float = 0.04  # m
-    vel_kp: float = 4.0  # 1/s, horizontal velocity error -> horizontal force (times mass)
+    vel_kp: float = 12.0  # 1/s, horizontal velocity error -> horizontal force (times mass)
     vel_ki: float = 0.3  # 1/s, velocity-error integrator trimming the stance sweep
     vel_int_max: float = 0.2  # m/s
     yaw_ki: float = 0.6  # 1/s, yaw-rate-error integrator trimming the stance sweep
     yaw_int_max: float = 0.5  # rad/s
     att_kp: float = 60.0  # N m/rad, roll/pitch stiffness
     att_kd: float = 3.0  # N m s/rad, roll/pitch damping
-    yaw_kd: float = 2.0  # N m s/rad, yaw-rate tracking moment
+    yaw_kd: float = 15.0  # N m s/rad, yaw-rate tracking moment
     wrench_reg: float = 1e-4  # Tikhonov term of the force split
     moment_weight: float = 10.0  # weight of moment rows against force rows in the split
     friction_ratio: float = 0.6  # |f_xy| <= ratio * f_z
@@ -79,6 +102,43 @@ class Gains:
     touchdown_max: tuple[float, float] = (0.15, 0.08)  # m, foothold deviation bound (x, y)
     height_ramp: float = 0.25  # m/s
     command_ramp: tuple[float, float, float] = (2.0, 2.0, 4.0)  # m/s^2, m/s^2, rad/s^2
+    # privileged adaptation to the episode's physical parameters (see Plant)
+    com_footholds: float = 1.0  # fraction of the whole-body CoM shift the nominal footholds follow
+    com_wrench: bool = True  # moments of the force split about the true CoM (else the trunk origin)
+    reach_allow: float = 0.06  # m of forward reach kept free beyond a forward CoM shift (raises the height)
+    friction_safety: float = 0.7  # |f_xy| <= min(friction_ratio, friction_safety * mu) * f_z
+    strength_comp: bool = True  # divide the feedforward torque by the episode's motor strength
+    search_rate: float = 0.4  # m/s, a stance foot without ground contact extends downwards at this rate
+    search_max: float = 0.08  # m
+    search_decay: float = 0.2  # m/s, the extension fades once the foot has touched
+    start_stance_s: float = 0.06  # s on all four legs after reset before the trot clock starts (the drop)
+    undelayed: bool = True  # read attitude, angular velocity and joints from info["state"] (not the delayed obs)
+
+
+@dataclass(frozen=True)
+class Plant:
+    """What the demonstrator knows of the robot it drives this episode (privileged: read from the env's
+    ``info["domain"]``, nominal without it): total mass (kg), whole-body centre of mass at the nominal
+    pose (trunk frame, m), contact friction, per-joint motor strength."""
+
+    mass: float = C.TOTAL_MASS
+    com: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    friction: float = 1.0
+    strength: tuple[float, ...] = (1.0,) * 12
+
+    @classmethod
+    def from_domain(cls, domain: dict[str, Any] | None) -> Plant:
+        """The plant of an env whose ``info["domain"]`` is ``domain`` (None: the nominal robot)."""
+        dom = domain or {}
+        added = float(dom.get("added_mass", 0.0))
+        off = np.asarray(dom.get("com_offset", np.zeros(3)), dtype=np.float64).reshape(3)
+        trunk = C.TRUNK_MASS + added
+        legs = C.TOTAL_MASS - C.TRUNK_MASS
+        com = (trunk * (np.asarray(C.TRUNK_COM) + off) + legs * np.asarray(LEGS_COM)) / (trunk + legs)
+        mu = float(dom.get("contact_friction", dom.get("friction", 1.0)))
+        strength = np.asarray(dom.get("motor_strength", np.ones(12)), dtype=np.float64).reshape(12)
+        return cls(mass=trunk + legs, com=tuple(float(c) for c in com), friction=mu,
+                   strength=tuple(float(x) for x in strength))
 
 
 @dataclass
@@ -212,8 +272,9 @@ class Demonstrator:
     ``Demonstrator(config)`` takes the env's :class:`~dmpc.robots.go2.env.Go2Config` (or a dict, or
     None for defaults) for kp, kd, action scale/clip and control dt. ``reset(env_or_seed, **params)``
     starts a new episode (params: the fields of :class:`DemoParams`); ``act(obs, info)`` returns the
-    (12,) action. It reads gravity, command and joint angles from ``obs`` and uses the privileged
-    ``info`` keys ``base_lin_vel``, ``base_height`` and (when present) ``domain["added_mass"]``.
+    (12,) action. It reads the command from ``obs`` and the privileged ``info`` keys ``base_lin_vel``,
+    ``base_height`` and, when present, ``state``, ``foot_contact`` and ``domain`` (see the module
+    docstring); ``plant`` is what it read from ``domain`` this episode.
     """
 
     def __init__(self, config: Any = None, gains: Gains | None = None) -> None:
@@ -241,6 +302,7 @@ class Demonstrator:
             self.rng = np.random.default_rng(int(src.integers(2**62)) if src is not None else None)
         self.params = make_params(**params)
         self._phase = 0.0
+        self._t = 0.0
         self._started = False
         self._in_stance = np.ones(4, dtype=bool)
         self._foot = np.zeros((4, 2))  # stance foot targets (trunk frame, relative to the trunk origin)
@@ -251,6 +313,10 @@ class Demonstrator:
         self._v_int = np.zeros(2)
         self._yaw_int = 0.0
         self._prev_q_des: np.ndarray | None = None
+        self.plant: Plant | None = None  # read from the first info of the episode
+        self._h_goal = self.params.base_height
+        self._search = np.zeros(4)  # m, ground-search extension per leg
+        self._touched = np.ones(4, dtype=bool)  # stance feet that touched the ground since their stance began
         return self.params
 
     @staticmethod
@@ -273,6 +339,17 @@ class Demonstrator:
         dt = cfg.control_dt
         obs = np.asarray(obs, dtype=np.float64)
         omega_b, gravity, cmd, q = obs[0:3], obs[3:6], check_command(obs[6:9]), obs[9:21]
+        if g.undelayed and "state" in info:  # privileged: the state now, not the latency-delayed observation
+            state = np.asarray(info["state"], dtype=np.float64)
+            omega_b, gravity, q = state[3:6], state[6:9], state[12:24]
+        if self.plant is None:
+            self.plant = Plant.from_domain(info.get("domain"))
+            fwd = max(0.0, g.com_footholds * (self.plant.com[0] - NOMINAL_COM[0]))
+            if fwd > 0:  # footholds ahead of the hips need a taller stance (else the knees touch the ground)
+                need = float(np.interp(fwd + g.reach_allow, KNEE_XMAX, KNEE_H))
+                self._h_goal = max(p.base_height, min(need, RANGES["base_height"][1]))
+        plant = self.plant
+        com = g.com_footholds * (np.asarray(plant.com) - NOMINAL_COM)  # foothold shift: the CoM's, trunk frame
         rot = level_rotation(gravity)  # trunk -> level frame
         v_lvl = rot @ np.asarray(info["base_lin_vel"], dtype=np.float64)
         w_lvl = rot @ omega_b
@@ -281,8 +358,8 @@ class Demonstrator:
         # reference ramps: first settle to the height, then accelerate
         if not self._started:
             self._h_ref = float(np.clip(height, *RANGES["base_height"]))
-        self._h_ref += float(np.clip(p.base_height - self._h_ref, -g.height_ramp * dt, g.height_ramp * dt))
-        rate = np.asarray(g.command_ramp) * dt * (1.0 if abs(p.base_height - self._h_ref) < 0.01 else 0.25)
+        self._h_ref += float(np.clip(self._h_goal - self._h_ref, -g.height_ramp * dt, g.height_ramp * dt))
+        rate = np.asarray(g.command_ramp) * dt * (1.0 if abs(self._h_goal - self._h_ref) < 0.01 else 0.25)
         self._cmd_ref += np.clip(cmd - self._cmd_ref, -rate, rate)
         cmd = self._cmd_ref.copy()
         h_ref = self._h_ref
@@ -290,7 +367,7 @@ class Demonstrator:
         # reach limits of a crouched leg -> foothold shift and stride-limited gait frequency
         x_max = float(np.interp(h_ref, KNEE_H, KNEE_XMAX)) - g.reach_margin
         x_shift = min(0.0, 0.5 * (x_max - 0.10))
-        half_stride = x_max - x_shift
+        half_stride = max(x_max - x_shift - max(com[0], 0.0), 0.03)
         foot_speed = abs(cmd[0]) + g.lateral_stride_weight * abs(cmd[1]) + 0.25 * abs(cmd[2])
         freq = max(p.gait_freq, foot_speed * p.duty / (2.0 * g.stride_fill * half_stride))
         freq = float(min(freq, max(g.max_freq, p.gait_freq)))
@@ -298,6 +375,7 @@ class Demonstrator:
         nominal = self._hip_xy.copy()
         nominal[:, 0] += p.foot_x_offset + x_shift
         nominal[:, 1] += np.sign(C.THIGH_OFFSET_Y) * p.stance_width
+        nominal += com[None, :2]  # the support polygon's centre under the true CoM
 
         # velocity / yaw-rate integrators trim the commanded stance sweep
         self._v_int = np.clip(self._v_int + g.vel_ki * (cmd[:2] - v_lvl[:2]) * dt, -g.vel_int_max, g.vel_int_max)
@@ -314,9 +392,12 @@ class Demonstrator:
             self._foot = nominal.copy()
             self._started = True
 
-        self._phase = (self._phase + freq * dt) % 1.0
+        starting = self._t < g.start_stance_s
+        self._t += dt
+        if not starting:
+            self._phase = (self._phase + freq * dt) % 1.0
         phase = (self._phase + PHASE_OFFSETS) % 1.0
-        stance = phase < p.duty
+        stance = (phase < p.duty) | starting
         swing_s = np.clip((phase - p.duty) / (1.0 - p.duty), 0.0, 1.0)
 
         touchdown = nominal + twist(nominal) * (0.5 * t_stance) + p.kv * (v_lvl[None, :2] - cmd[None, :2])
@@ -342,6 +423,15 @@ class Demonstrator:
                 z[i] += step_h * math.sin(math.pi * s)
             self._in_stance[i] = stance[i]
 
+        # ground search (privileged contacts): a stance foot that has not touched down yet -- a late touchdown,
+        # a leg left short by the initial pose -- reaches further down; the extension fades once it has touched
+        contact = np.asarray(info["foot_contact"], dtype=bool) if "foot_contact" in info else stance
+        self._touched = stance & (contact | self._touched)
+        self._search = np.where(stance & ~self._touched, np.minimum(self._search + g.search_rate * dt, g.search_max),
+                                np.maximum(self._search - g.search_decay * dt, 0.0))
+        self._search[~stance] = 0.0
+        z -= self._search
+
         self._h_int = float(np.clip(self._h_int + g.height_ki * (h_ref - height) * dt, -g.height_int_max,
                                     g.height_int_max))
         z -= self._h_int
@@ -349,9 +439,14 @@ class Demonstrator:
         xy[:, 1] = np.clip(xy[:, 1], nominal[:, 1] - 0.1, nominal[:, 1] + 0.1)
         q_des = leg_ik(np.concatenate([xy, z[:, None]], axis=1) - C.HIP_OFFSETS)
 
-        mass = p.mass + float(info.get("domain", {}).get("added_mass", 0.0))  # privileged randomized mass
-        forces = self._stance_forces(stance, q, rot, gravity, v_lvl, w_lvl, height, h_ref, cmd, mass)
+        mass = p.mass + plant.mass - C.TOTAL_MASS  # privileged randomized mass
+        mu = min(g.friction_ratio, g.friction_safety * plant.friction)
+        com_ref = np.asarray(plant.com) if g.com_wrench else np.zeros(3)
+        forces = self._stance_forces(self._touched, q, rot, gravity, v_lvl, w_lvl, height, h_ref, cmd, mass, mu,
+                                     com_ref)  # split over the feet that have touched down
         tau_ff = -np.einsum("lij,li->lj", leg_jacobian(q_des), forces @ rot).reshape(12)
+        if g.strength_comp:
+            tau_ff = tau_ff / np.asarray(plant.strength)
         qd_des = np.zeros(12) if self._prev_q_des is None else (q_des - self._prev_q_des) / dt
         self._prev_q_des = q_des
         kd_ff = np.where(np.repeat(stance, 3), g.stance_kd_ff, 1.0) * cfg.kd * qd_des
@@ -364,7 +459,8 @@ class Demonstrator:
 
     def _stance_forces(
         self, stance: np.ndarray, q: np.ndarray, rot: np.ndarray, gravity: np.ndarray, v_lvl: np.ndarray,
-        w_lvl: np.ndarray, height: float, h_ref: float, cmd: np.ndarray, mass: float,
+        w_lvl: np.ndarray, height: float, h_ref: float, cmd: np.ndarray, mass: float, mu: float,
+        com: np.ndarray,
     ) -> np.ndarray:
         """(4, 3) ground forces on the stance feet (level frame) realising the desired trunk wrench."""
         g = self.gains
@@ -379,7 +475,7 @@ class Demonstrator:
         wrench[2] = mass * GRAVITY + g.height_kp * (h_ref - height) - g.height_kd * v_lvl[2]
         wrench[3:5] = -g.att_kp * tilt[:2] - g.att_kd * w_lvl[:2]
         wrench[5] = g.yaw_kd * (cmd[2] - w_lvl[2])
-        feet = (leg_fk(q) + C.HIP_OFFSETS) @ rot.T  # measured foot positions, level frame
+        feet = (leg_fk(q) + C.HIP_OFFSETS - com) @ rot.T  # measured foot positions about the CoM, level frame
         amat = np.zeros((6, 3 * idx.size))
         for k, leg in enumerate(idx):
             r = feet[leg]
@@ -389,7 +485,7 @@ class Demonstrator:
         lhs = amat.T @ (wts[:, None] * amat) + g.wrench_reg * np.eye(3 * idx.size)
         sol = np.linalg.solve(lhs, amat.T @ (wts * wrench)).reshape(-1, 3)
         sol[:, 2] = np.maximum(sol[:, 2], 0.0)
-        lim = g.friction_ratio * sol[:, 2:3]
+        lim = mu * sol[:, 2:3]
         sol[:, :2] = np.clip(sol[:, :2], -lim, lim)
         forces[idx] = sol
         return forces
@@ -421,8 +517,11 @@ class BatchedDemonstrator:
             row: dict[str, Any] = {
                 "base_lin_vel": infos["base_lin_vel"][i], "base_height": float(infos["base_height"][i])
             }
+            for key in ("state", "foot_contact", "foot_pos"):
+                if key in infos:
+                    row[key] = infos[key][i]
             if "domain" in infos:
-                row["domain"] = {"added_mass": float(infos["domain"]["added_mass"][i])}
+                row["domain"] = {k: v[i] for k, v in infos["domain"].items()}
             out[i] = demo.act(obs[i], row)
         return out
 
