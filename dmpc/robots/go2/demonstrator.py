@@ -22,7 +22,9 @@ How it walks
   thigh touches the ground), footholds shift back, and the swing height is capped so the leg keeps
   ``min_leg`` m of length (else the calf hits its joint limit).
 * The height and the command are ramped (0.25 m/s; 2 m/s^2, 4 rad/s^2) so a fresh episode first
-  settles to its height, then accelerates; the first 0.06 s after reset all four legs are in stance.
+  settles to its height, then accelerates; the first 0.06 s after reset all four legs are in stance,
+  and the command waits (trotting in place) until the trunk is level and still, at most 0.3 s -- a
+  randomized initial pose drops the robot onto uneven legs.
 
 Privileged inputs (a teacher may know what the env randomized)
 --------------------------------------------------------------
@@ -112,6 +114,9 @@ class Gains:
     search_max: float = 0.08  # m
     search_decay: float = 0.2  # m/s, the extension fades once the foot has touched
     start_stance_s: float = 0.06  # s on all four legs after reset before the trot clock starts (the drop)
+    start_hold_s: float = 0.3  # s, longest the command waits at zero after reset (trotting in place) for a level,
+    # still trunk: a randomized initial pose drops the robot onto uneven legs
+
     undelayed: bool = True  # read attitude, angular velocity and joints from info["state"] (not the delayed obs)
 
 
@@ -303,6 +308,7 @@ class Demonstrator:
         self.params = make_params(**params)
         self._phase = 0.0
         self._t = 0.0
+        self._holding = True
         self._started = False
         self._in_stance = np.ones(4, dtype=bool)
         self._foot = np.zeros((4, 2))  # stance foot targets (trunk frame, relative to the trunk origin)
@@ -360,6 +366,12 @@ class Demonstrator:
             self._h_ref = float(np.clip(height, *RANGES["base_height"]))
         self._h_ref += float(np.clip(self._h_goal - self._h_ref, -g.height_ramp * dt, g.height_ramp * dt))
         rate = np.asarray(g.command_ramp) * dt * (1.0 if abs(self._h_goal - self._h_ref) < 0.01 else 0.25)
+        if self._holding:  # released for good once the trunk is level and still (or at start_hold_s)
+            level = float(gravity[2]) < -0.99 and float(np.linalg.norm(w_lvl[:2])) < 0.5  # tilt < 8 deg, still
+            steady = level and self._t >= g.start_stance_s
+            self._holding = self._t < g.start_hold_s and not steady
+            if self._holding:
+                rate = rate * 0.0
         self._cmd_ref += np.clip(cmd - self._cmd_ref, -rate, rate)
         cmd = self._cmd_ref.copy()
         h_ref = self._h_ref
