@@ -85,12 +85,16 @@ def _term(kind: registry.TermKind, name: str, where: str) -> registry.TermInfo:
     return terms[name]
 
 
-def load_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Task:
-    """Compose, validate and load plugins; check term names and parameters (layout-free checks)."""
-    from dmpc.config import compose_task
+def load_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] = (), *,
+              allow_env: bool = False) -> Task:
+    """Compose, validate and load plugins; check term names and parameters (layout-free checks).
+
+    ``allow_env`` lets the task read the machine through ``${oc.env:...}`` (refused otherwise).
+    """
+    from dmpc.config import compose_task, split_overrides
 
     path = Path(task_file).resolve() if Path(task_file).exists() else Path(task_file)
-    data = compose_task(task_file, overrides)
+    data = compose_task(task_file, split_overrides(overrides)[0], allow_env=allow_env)
     spec = parse_task(data, source=Path(task_file).name)
     registry.load_all(spec.plugins, base_dir=path.parent)
     for name, r in spec.rewards.items():
@@ -102,15 +106,9 @@ def load_task(task_file: str | Path, overrides: list[str] | tuple[str, ...] = ()
 
 def resolve_layout(spec: TaskSpec) -> tuple[Layout, float]:
     """The layout and control period the task's terms bind to (the robot's; a checkpoint must match it)."""
-    if spec.robot == "point_mass":
-        from dmpc.toy import point_mass
-
-        return point_mass.point_mass_layout(), point_mass.DT
     from dmpc import robots
 
     try:
-        layout = robots.layout(spec.robot)
-        dt = float(robots.config_class(spec.robot)().control_dt)
+        return robots.layout(spec.robot), robots.control_dt(spec.robot)
     except DmpcError as exc:
         raise DmpcError(f"robot: {exc}") from None
-    return layout, dt

@@ -1,10 +1,23 @@
-"""Shared fixtures: the repo root and a small robot-like layout for term tests."""
+"""Shared fixtures and helpers: the repo root, and `dmpc` run in-process.
+
+The suite writes nothing into the checkout: no bytecode caches (here and in subprocesses), no
+pytest cache (``-p no:cacheprovider`` in pyproject), every output under ``tmp_path``.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import io
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+sys.dont_write_bytecode = True
+os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -12,3 +25,60 @@ REPO = Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="session")
 def repo() -> Path:
     return REPO
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Iterator[None]:
+    """Every test on one intra-op thread: tiny models and small projections run fastest (and most
+    reproducibly) that way, above all on a busy 2-core machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@dataclass
+class CliResult:
+    """What one in-process `dmpc` call printed and returned (the shape of subprocess.CompletedProcess)."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def run_cli(*args: str, cwd: Path | None = None) -> CliResult:
+    """Run `dmpc ARGS` in this process (no 6-10 s interpreter + torch start per call); cwd is restored."""
+    from dmpc.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    old = Path.cwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(list(args))
+            except SystemExit as exc:  # argparse errors
+                code = int(exc.code) if isinstance(exc.code, int) else 2
+    finally:
+        os.chdir(old)
+    return CliResult(code, out.getvalue(), err.getvalue())
+
+
+@pytest.fixture(scope="session")
+def point_mass_prior(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny point-mass prior (40 steps of a small U-Net on scripted episodes), H = 11."""
+    import torch
+
+    from dmpc.apps.train import TrainConfig, train_on_windows
+    from dmpc.robots.point_mass import generate_dataset, point_mass_layout
+
+    out = tmp_path_factory.mktemp("pm") / "ckpt"
+    windows = generate_dataset(num_episodes=32, length=24, horizon=12, stride=4, seed=0)
+    cfg = TrainConfig(out=str(out), horizon=11, steps=40, batch_size=64, warmup_steps=2, save_every=40,
+                      val_every=40, log_every=20, model="unet",
+                      model_kwargs={"channels": 8, "channel_mults": [1, 2], "groups": 4, "emb_dim": 8})
+    train_on_windows(windows.to(torch.float32), point_mass_layout(), cfg, dt=0.1)
+    return out

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -12,7 +12,7 @@ import torch
 import dmpc.constraints as C
 from dmpc import registry
 from dmpc.constraints.base import ConstraintSet
-from dmpc.errors import DmpcError
+from dmpc.errors import DmpcError, NonFiniteError
 from dmpc.layout import Field, Layout
 from dmpc.registry import BuildContext, all_terms, get
 
@@ -25,14 +25,6 @@ RNG = np.random.default_rng(7)
 POLY_A = RNG.normal(size=(20, 12))
 POLY_B = RNG.uniform(0.5, 1.5, size=20)  # contains a ball around 0, so it is never empty
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    """The projections work on small matrices: intra-op threads only add contention on a busy CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def batch(seed: int = 0, scale: float = 2.0, dtype: torch.dtype = torch.float64) -> torch.Tensor:
@@ -373,3 +365,63 @@ def test_state_field_leaves_the_measured_step_alone() -> None:
     all_steps = registry.get("constraint", "box").bind(
         ctx, {"field": "q", "low": -1.0, "high": 1.0, "steps": [0, 1, 2, 3, 4]}, where="c")
     assert torch.all(all_steps.project(tau)[:, :, :2] == 1.0)
+
+
+# -- non-finite input -----------------------------------------------------------------------------
+NON_FINITE_SETS: dict[str, Callable[[], ConstraintSet]] = {
+    **CONVEX,
+    "box_rate": lambda: build("box", field="q", low=-1.0, high=1.0, rate=0.1),
+    "box_v_one_sided": lambda: build("box", field="v", high=0.25),
+    "intersection_fast": lambda: C.Intersection([build("box", field="q", low=-1.0, high=1.0),
+                                                 build("rate_limit", field="q", delta=0.2)]),
+    "intersection_cvxpy": lambda: C.Intersection([build("box", field="q", low=-1.0, high=1.0),
+                                                  build("rate_limit", field="q", delta=0.2)], method="cvxpy"),
+}
+
+
+@pytest.mark.parametrize("name", list(NON_FINITE_SETS))
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_input_raises_naming_the_constraint(name: str, bad: float) -> None:
+    """NaN/inf in, never NaN out as if valid: a one-line NonFiniteError (a DmpcError) that names the set."""
+    s = NON_FINITE_SETS[name]()
+    s.name = f"constraints.{name}"
+    y = batch(seed=4)
+    y[5, 3, 2] = bad
+    paths = [s.project] + [getattr(s, p) for p in ("project_fast", "project_cvxpy") if hasattr(s, p)]
+    if name == "intersection_cvxpy":
+        paths = [s.project, s.project_cvxpy]
+    for project in paths:
+        with pytest.raises(NonFiniteError) as exc:
+            project(y)
+        msg = str(exc.value)
+        assert msg.startswith(f"constraints.{name}: ") and "NaN/inf" in msg and "\n" not in msg
+        assert "candidate 5, step 3, column 2" in msg
+    assert isinstance(exc.value, DmpcError)
+
+
+
+def test_nan_plan_through_a_builtin_projection_is_a_failed_plan() -> None:
+    """The sampler turns the projection's NonFiniteError on a NaN trajectory into a failed plan."""
+    from dmpc.diffusion import DDPMScheduler, Denoiser, DenoiserWrapper, Normalizer
+    from dmpc.robots.point_mass import DT, point_mass_layout
+    from dmpc.sampler import DiffusionSampler, NonFinitePlanError
+
+    class NaNDenoiser(Denoiser):
+        def forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+            return torch.full_like(x_k, float("nan"))
+
+    class Reward:
+        def __call__(self, traj: Any) -> Any:
+            total = traj.data.sum((1, 2))
+            return type("R", (), {"total": total, "terms": {}})()
+
+    layout, horizon = point_mass_layout(), 10
+    box = registry.get("constraint", "box").bind(BuildContext(layout=layout, horizon=horizon, dt=DT),
+                                                 {"field": "force", "low": -1.0, "high": 1.0}, "constraints.box")
+    box.name = "force_box"  # the task loader names a set after its YAML key
+    normalizer = Normalizer.fit(torch.randn(64, horizon, layout.dim, generator=torch.Generator().manual_seed(0)))
+    sampler = DiffusionSampler(DenoiserWrapper(NaNDenoiser(horizon, layout.dim), normalizer), DDPMScheduler(5),
+                               Reward(), box, layout, DT, n_candidates=4)  # type: ignore[arg-type]
+    with pytest.raises(NonFinitePlanError) as exc:
+        sampler.plan(torch.zeros(2, 4), generator=torch.Generator().manual_seed(0))
+    assert isinstance(exc.value.__cause__, NonFiniteError) and str(exc.value.__cause__).startswith("force_box: ")

@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import CliResult, run_cli
 
-from dmpc.data.collect import collect
+from dmpc.apps.collect import collect
+from dmpc.apps.train import parse_train_config, train, train_on_windows
 from dmpc.layout import Field, Layout
-from dmpc.train import parse_train_config, train, train_on_windows
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -36,10 +34,8 @@ def tiny_go2_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def dmpc(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return subprocess.run([sys.executable, "-m", "dmpc", *args], capture_output=True, text=True, timeout=600,
-                          cwd=cwd, env=env)
+def dmpc(*args: str, cwd: Path) -> CliResult:
+    return run_cli(*args, cwd=cwd)
 
 
 def test_run_writes_summary_and_steps(tiny_go2_checkpoint: Path, tmp_path: Path) -> None:
@@ -121,7 +117,7 @@ def test_shipped_checkpoint_runs_the_walk_task(tmp_path: Path) -> None:
 def test_a_shipped_checkpoint_is_found_by_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str,
                                                max_params: int) -> None:
     """`checkpoint=go2_walk_small` (the real-time prior) or `go2_walk_finetuned` resolve to dmpc/assets/."""
-    from dmpc.planner import ASSETS, checkpoint_path, load_task_checkpoint
+    from dmpc.apps.planner import ASSETS, checkpoint_path, load_task_checkpoint
     from dmpc.task import load_task
 
     monkeypatch.chdir(tmp_path)

@@ -14,9 +14,11 @@ rewards: {}
 constraints: {}
 env: {}
 run:
+  clock: lockstep
   episodes: 1
   seconds: 20.0
   num_envs: 1
   output_dir: null
   video: false
   live: true
+  weight_schedule: {}
