@@ -163,8 +163,13 @@ def _impact_job(args: tuple[float, int, bool, int]) -> dict[str, Any]:
             "peak_vy": peak_vy}
 
 
+def _dynamics(args: argparse.Namespace) -> tuple[bool, ...]:
+    """The ``randomized`` flags of the commands / impact rows ``--dynamics`` asks for."""
+    return {"both": (False, True), "nominal": (False,), "dr": (True,)}[args.dynamics]
+
+
 def _commands_table(pool: Any, args: argparse.Namespace) -> None:
-    jobs = [(name, i, dr, args.seconds, args.gait, args.seed, args.friction_model) for dr in (False, True)
+    jobs = [(name, i, dr, args.seconds, args.gait, args.seed, args.friction_model) for dr in _dynamics(args)
             for name in COMMANDS for i in range(args.episodes)]
     t0 = time.time()
     res = pool.map(_command_job, jobs, chunksize=4)
@@ -173,7 +178,7 @@ def _commands_table(pool: Any, args: argparse.Namespace) -> None:
           f"{args.gait}, friction_model {args.friction_model}; {wall:.0f} s on {args.workers} workers)")
     print("| command | dynamics | episodes | no fall (strict) | no fall (base contact) | E_v | E_yaw |")
     print("|---|---|---|---|---|---|---|")
-    for dr in (False, True):
+    for dr in _dynamics(args):
         for name in COMMANDS:
             rows = [r for r in res if r["name"] == name and r["randomized"] == dr]
             ok_s = sum(r["strict"] is None for r in rows)
@@ -199,14 +204,14 @@ def _commands_table(pool: Any, args: argparse.Namespace) -> None:
 
 
 def _impact_table(pool: Any, args: argparse.Namespace) -> None:
-    jobs = [(a, i, dr, args.seed) for dr in (False, True) for a in (60.0, 90.0) for i in range(args.episodes)]
+    jobs = [(a, i, dr, args.seed) for dr in _dynamics(args) for a in (60.0, 90.0) for i in range(args.episodes)]
     res = pool.map(_impact_job, jobs, chunksize=2)
     print(f"\n## Pendulum impact (3.8 kg, 1.2 m; {args.episodes} trials per level; walking at 0.5 m/s; strike at "
           "[4, 6] s, random side; fail: strict fall or < 0.2 m/s for > 2 s)")
     print("| release angle | dynamics | trials | struck | strike speed m/s (formula) | peak |v_y| m/s | falls | "
           "stalls | success |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for dr in (False, True):
+    for dr in _dynamics(args):
         for a in (60.0, 90.0):
             rows = [r for k, r in enumerate(res) if jobs[k][0] == a and jobs[k][2] == dr]
             ok = sum(not (r["fell"] or r["stalled"]) for r in rows)
@@ -229,6 +234,9 @@ def main() -> None:
                     help="randomization.friction_model of the randomized rows")
     ap.add_argument("--gait", choices=("sampled", "default"), default="sampled",
                     help="gait parameters of the commands table")
+    ap.add_argument("--dynamics", choices=("both", "nominal", "dr"), default="both",
+                    help="rows of the commands and impact tables: nominal, DR or both (the DR rows alone take "
+                         "half the time)")
     ap.add_argument("--tables", default=None,
                     help="comma-separated subset of commands,stability,grid,impact (default: stability,grid; "
                          "with --randomized: commands,stability,grid)")
