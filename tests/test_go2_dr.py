@@ -228,3 +228,25 @@ def test_nominal_stand_is_no_fall_either_way() -> None:
 def test_bad_fall_criterion_lists_the_choices() -> None:
     with pytest.raises(DmpcError, match="fall_criterion: .*'strict' or 'base_contact'"):
         Go2Env(fall_criterion="tilt")
+
+
+def test_run_metrics_count_falls_both_ways() -> None:
+    """The run summary's Go2 metrics: a nominal stand, a strict-only fall (tilted in the air) and a fall
+    under both criteria (upside down) -> 1/3 of episodes without a strict fall, 2/3 without a base-contact one."""
+    from dmpc.robots.go2.metrics import Go2Metrics
+
+    metrics = Go2Metrics(0.02)
+    stand = Go2Env(fall_criterion="base_contact")
+    metrics.start(0, stand.reset(seed=0)[1])
+    for _ in range(5):
+        row = metrics.step(0, stand.step(np.zeros(12))[-1])
+        assert row[-2:] == [0, 0]
+    for key, (z, quat) in enumerate([(1.0, (np.cos(0.6), np.sin(0.6), 0.0, 0.0)), (1.5, (0.0, 1.0, 0.0, 0.0))], 1):
+        env = Go2Env(fall_criterion="base_contact")
+        metrics.start(key, env.reset(seed=0)[1])
+        info = _stage(env, z, quat)
+        assert metrics.step(key, info)[-2:] == [1, 0]  # strict fall; no trunk contact in the air
+    summary = metrics.summary()
+    assert summary["no_fall_strict"] == pytest.approx(1 / 3)
+    assert summary["no_fall_base_contact"] == pytest.approx(2 / 3)
+    assert set(summary) >= set(Go2Metrics.labels)

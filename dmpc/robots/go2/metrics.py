@@ -8,7 +8,13 @@ Over every executed env step of a run (all episodes):
 - ``mean_power`` (W) and ``distance`` (m, horizontal path length of the trunk);
 - ``tracking_lin_exp`` = mean_t exp(-||v_xy - c_xy||^2 / 0.25) and ``tracking_yaw_exp`` = mean_t
   exp(-(w_z - c_yaw)^2 / 0.25): the exponential tracking measures of the paper's Table I protocol (the
-  legged_gym family's tracking rewards, sigma 0.25), 1 when tracking is perfect.
+  legged_gym family's tracking rewards, sigma 0.25), 1 when tracking is perfect;
+- ``no_fall_strict`` and ``no_fall_base_contact``: the fraction of episodes in which the env's
+  ``fall_strict`` / ``fall_base_contact`` never fired (see :mod:`dmpc.robots.go2.env`): dmpc's strict
+  criterion and the legged_gym family's trunk-contact one, counted over the steps the robot executed.
+  Only the env's ``fall_criterion`` ends an episode, so under the default ``strict`` an episode stops at
+  its strict fall and a later trunk contact is never seen (the base-contact figure is then an upper
+  bound); under ``fall_criterion: base_contact`` both are exact.
 """
 
 from __future__ import annotations
@@ -22,11 +28,13 @@ class Go2Metrics:
     """Accumulates the Go2's summary measures over a run; :meth:`step` also gives the CSV values."""
 
     columns = ("vx", "vy", "yaw_rate", "cmd_vx", "cmd_vy", "cmd_yaw", "base_height", "mech_power", "base_x",
-               "base_y")
+               "base_y", "fall_strict", "base_contact")
     labels = {"velocity_error": ("velocity error E_v", ".1%"), "energy_per_meter": ("energy per meter (J/m)", ".1f"),
               "mean_power": ("mean mechanical power (W)", ".1f"), "distance": ("distance travelled (m)", ".1f"),
               "tracking_lin_exp": ("tracking exp(-|v - c|^2 / 0.25), planar", ".4f"),
-              "tracking_yaw_exp": ("tracking exp(-(w - c)^2 / 0.25), yaw", ".4f")}
+              "tracking_yaw_exp": ("tracking exp(-(w - c)^2 / 0.25), yaw", ".4f"),
+              "no_fall_strict": ("no fall, strict (trunk/hip/thigh contact, tilt, height)", ".0%"),
+              "no_fall_base_contact": ("no fall, base contact (legged_gym family)", ".0%")}
     sigma = 0.25
 
     def __init__(self, dt: float) -> None:
@@ -38,10 +46,12 @@ class Go2Metrics:
         self.positions: dict[int, np.ndarray] = {}
         self.track_lin: list[float] = []
         self.track_yaw: list[float] = []
+        self.fell: dict[int, list[bool]] = {}  # episode -> [strict fall seen, base-contact fall seen]
 
     def start(self, key: int, info: dict[str, Any]) -> None:
         """Env episode ``key`` starts from the reset ``info``."""
         self.positions[key] = np.asarray(info["base_pos"][:2], dtype=np.float64)
+        self.fell[key] = [False, False]
 
     def step(self, key: int, info: dict[str, Any]) -> list[Any]:
         """Account one step of episode ``key``; returns the values of :attr:`columns`."""
@@ -58,10 +68,16 @@ class Go2Metrics:
         pos = np.asarray(info["base_pos"][:2], dtype=np.float64)
         self.distance += float(np.linalg.norm(pos - self.positions[key]))
         self.positions[key] = pos
+        strict, base = bool(info.get("fall_strict", False)), bool(info.get("fall_base_contact", False))
+        fell = self.fell.setdefault(key, [False, False])
+        fell[0], fell[1] = fell[0] or strict, fell[1] or base
+        contact = int(bool(info.get("base_contact", False)))
         return [*np.round(v, 4), *np.round(c, 4), round(float(info["base_height"]), 4), round(power, 3),
-                round(float(pos[0]), 4), round(float(pos[1]), 4)]
+                round(float(pos[0]), 4), round(float(pos[1]), 4), int(strict), contact]
 
     def summary(self) -> dict[str, float | None]:
+        n = len(self.fell)
+        falls_strict, falls_base = sum(f[0] for f in self.fell.values()), sum(f[1] for f in self.fell.values())
         return {
             "velocity_error": float(np.mean(self.vel_err)) if self.vel_err else None,
             "energy_per_meter": self.energy / self.distance if self.distance > 1e-3 else None,
@@ -69,4 +85,6 @@ class Go2Metrics:
             "distance": self.distance,
             "tracking_lin_exp": float(np.mean(self.track_lin)) if self.track_lin else None,
             "tracking_yaw_exp": float(np.mean(self.track_yaw)) if self.track_yaw else None,
+            "no_fall_strict": 1.0 - falls_strict / n if n else None,
+            "no_fall_base_contact": 1.0 - falls_base / n if n else None,
         }
