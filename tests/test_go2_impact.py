@@ -98,3 +98,65 @@ def test_bad_impact_is_one_line_naming_the_key(impact: dict, match: str) -> None
     with pytest.raises(DmpcError, match=match) as exc:
         Go2Env(impact=impact)
     assert "\n" not in str(exc.value)
+
+
+def _strike_impulse(angle: float, side: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """Integrate the bob-robot contact forces over the first touch, substep by substep.
+
+    Returns (the impulse on the robot, the bob's momentum change over the touch, the bob's speed before
+    it), world frame."""
+    env = Go2Env(impact={"angle_deg": angle, "side": side, "time_s": 1.5}, episode_length_s=3.0)
+    env.reset(seed=0)
+    m, d = env.model, env.data
+    bob = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "impact_bob")
+    geom = env._imp_geom
+    rec: dict = {"impulse": np.zeros(3), "v0": None, "v1": None, "before": None, "touching": False}
+
+    def bob_velocity() -> np.ndarray:
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, bob, vel, 0)  # at the bob's CoM, world frame
+        return vel[3:]
+
+    before, after = env._impact_before_substep, env._impact_after_substep
+
+    def before_hook() -> None:
+        before()
+        rec["before"] = bob_velocity()
+
+    def after_hook() -> None:
+        after()
+        if rec["v1"] is not None:
+            return
+        touching, f6 = False, np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if geom in (c.geom1, c.geom2):
+                mujoco.mj_contactForce(m, d, i, f6)
+                f = c.frame.reshape(3, 3).T @ f6[:3]  # contact frame -> world: the force geom1 exerts on geom2
+                rec["impulse"] += (f if c.geom1 == geom else -f) * m.opt.timestep
+                touching = True
+        if touching and not rec["touching"]:
+            rec["touching"], rec["v0"] = True, rec["before"]
+        elif rec["touching"] and not touching:
+            rec["v1"] = bob_velocity()
+
+    env._impact_before_substep, env._impact_after_substep = before_hook, after_hook  # type: ignore[method-assign]
+    for _ in range(int(3.0 / env.config.control_dt)):
+        *_, terminated, truncated, _ = env.step(np.zeros(12))
+        if rec["v1"] is not None or terminated or truncated:
+            break
+    assert rec["v0"] is not None and rec["v1"] is not None, "the bob never touched, or never let go"
+    return rec["impulse"], env.config.impact.mass * (rec["v1"] - rec["v0"]), float(np.linalg.norm(rec["v0"]))
+
+
+@pytest.mark.parametrize(("angle", "side"), [(60.0, "left"), (90.0, "right")])
+def test_the_strike_delivers_a_real_impulse(angle: float, side: str) -> None:
+    """The contact forces on the robot, integrated over the touch, equal the lateral momentum the bob
+    loses (Newton's third law through MuJoCo's solver) and are most of m v: a blow, not a graze."""
+    impulse, dp_bob, v0 = _strike_impulse(angle, side)
+    mass = ImpactConfig().mass
+    assert v0 == pytest.approx(math.sqrt(2 * 9.81 * 1.2 * (1 - math.cos(math.radians(angle)))), rel=0.01)
+    # the hinge swings the bob in the world y-z plane at the strike (the robot faces +x); y is the blow
+    assert impulse[1] == pytest.approx(-dp_bob[1], rel=0.02)
+    assert abs(impulse[1]) > 0.8 * mass * v0
+    assert np.sign(impulse[1]) == (-1.0 if side == "left" else 1.0)  # away from the struck side
