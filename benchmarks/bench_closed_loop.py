@@ -14,7 +14,10 @@ Suites:
   finetune    Table II: the pretrained prior (--pretrained, default go2_walk) vs --finetuned at
               0.5 / 0.7 / 1.0 m/s forward, under the robot's domain randomization (the paper's ranges)
 Results land in runs/bench/<suite>/<case>/ (summary.json, steps.csv); the table is printed and
-written to runs/bench/<suite>/table.md.
+written to runs/bench/<suite>/table.md. ``stability`` counts the episodes the env ended (its
+``fall_criterion``, strict by default); ``no fall, base contact`` is the legged_gym family's criterion
+from the same steps (an upper bound under ``strict``; ``--override env.fall_criterion=base_contact``
+makes both exact, the strict figure then being the robot's ``no_fall_strict`` measure).
 """
 
 from __future__ import annotations
@@ -118,8 +121,8 @@ def main() -> None:
     p.add_argument("--name", default=None, help="results folder name under runs/bench (default: the suite)")
     args = p.parse_args()
     root = Path("runs/bench") / (args.name or args.suite)
-    lines = ["| case | stability | E_v | energy J/m | rear calf mean | violation planned | violation executed "
-             "| plan p50 / p99 ms | extra |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | stability | no fall, base contact | E_v | energy J/m | rear calf mean | violation planned "
+             "| violation executed | plan p50 / p99 ms | extra |", "|---|---|---|---|---|---|---|---|---|---|"]
     for label, task_file, overrides in suite(args.suite, args.finetuned, args.pretrained):
         if args.only and args.only not in label:
             continue
@@ -139,7 +142,8 @@ def main() -> None:
         elif "joint" in task_file:
             pen = data["reward_terms_executed"].get("rear_calf")
             extra = f"posture penalty {fmt(pen, '.4f')}"
-        line = (f"| {label} | {summary.stability:.0%} | {fmt(summary.measure('velocity_error'), '.1%')} | "
+        line = (f"| {label} | {summary.stability:.0%} | {fmt(summary.measure('no_fall_base_contact'), '.0%')} | "
+                f"{fmt(summary.measure('velocity_error'), '.1%')} | "
                 f"{fmt(summary.measure('energy_per_meter'), '.1f')} | {fmt(rear_calf_mean(data), '.3f')} | "
                 f"{summary.violation_planned_max:.1e} | {summary.violation_executed_max:.1e} | "
                 f"{summary.plan_latency_ms_p50:.1f} / {summary.plan_latency_ms_p99:.1f} | {extra} |")
