@@ -7,7 +7,9 @@
 #                                                #   (the real-time prior; ~16 min training on 2 shared cores)
 #   bash scripts/reproduce_checkpoint.sh finetuned   # dmpc/assets/go2_walk_finetuned: the shipped go2_walk
 #                                                #   finetuned under domain randomization (~20 s collection,
-#                                                #   ~9 min finetuning on 2 shared cores; bit-identical weights)
+#                                                #   ~9 min finetuning on 2 shared cores)
+# The shipped weights come out bit-identical at commit 9741904 (before the privileged demonstrator and
+# the paper's friction semantics); later commits collect the new demonstrator's data.
 # Pass STEPS=... to train longer. A killed run continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
