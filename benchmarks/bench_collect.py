@@ -3,6 +3,7 @@
     python benchmarks/bench_collect.py                          # Go2, 8 episodes x 5 s, workers 1 and 2
     python benchmarks/bench_collect.py --episodes 16 --seconds 10 --workers 1 2 --start-method spawn
     python benchmarks/bench_collect.py --json results.json
+    python benchmarks/bench_collect.py --randomize 1 --workers 2 --no-baseline     # under the paper's DR
 
 Each row is one real :func:`dmpc.apps.collect.collect` run into a fresh file in a temp directory
 (worker start, env construction, the demonstrator, pickling episodes back to the main process and
@@ -28,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from dmpc.apps.collect import CollectOptions, Go2Recipe, _start_method, collect
+from dmpc.apps.collect import CollectOptions, _start_method, collect, get_recipe, run_episode
 
 
 def cpu_seconds() -> float:
@@ -37,23 +38,25 @@ def cpu_seconds() -> float:
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def baseline(seconds: float, episodes: int, seed: int) -> dict[str, Any]:
+def baseline(seconds: float, episodes: int, seed: int, randomize: float = 0.0) -> dict[str, Any]:
     """Env + demonstrator steps/s in-process (arrays recorded, nothing written), the same specs."""
-    recipe = Go2Recipe()
-    opts = CollectOptions.build(out="unused.h5", episodes=episodes, seconds=seconds, seed=seed)
+    recipe = get_recipe("go2")
+    opts = CollectOptions.build(recipe, out="unused.h5", episodes=episodes, seconds=seconds, seed=seed,
+                                randomize=randomize)
     steps, t0, c0 = 0, time.perf_counter(), cpu_seconds()
     for i in range(episodes):
-        steps += recipe.run(opts, recipe.spec(opts, i), None).length
+        steps += run_episode(recipe, opts, recipe.spec(opts, i), None).length
     dt, cpu = time.perf_counter() - t0, cpu_seconds() - c0
-    return {"mode": "baseline (recipe.run, no file)", "workers": 1, "episodes": episodes, "steps": steps,
+    return {"mode": "baseline (run_episode, no file)", "workers": 1, "episodes": episodes, "steps": steps,
             "seconds": dt, "cpu_s": cpu, "steps_per_s": steps / dt, "episodes_per_min": 60 * episodes / dt}
 
 
-def run(episodes: int, seconds: float, workers: int, seed: int, start_method: str, tmp: Path) -> dict[str, Any]:
+def run(episodes: int, seconds: float, workers: int, seed: int, start_method: str, tmp: Path,
+        randomize: float = 0.0) -> dict[str, Any]:
     path = tmp / f"bench_w{workers}.h5"
     t0, c0 = time.perf_counter(), cpu_seconds()
     res = collect(path, episodes, seconds=seconds, workers=workers, seed=seed, progress=False,
-                  start_method=start_method)
+                  start_method=start_method, randomize=randomize)
     wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
     mode = f"collect ({_start_method(start_method)} workers)" if workers > 1 else "collect (in-process)"
     return {"mode": mode, "workers": workers,
@@ -70,19 +73,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--start-method", default="auto", choices=["auto", "fork", "spawn", "forkserver"])
     p.add_argument("--no-baseline", action="store_true")
+    p.add_argument("--randomize", type=float, default=0.0, help="fraction of episodes under domain randomization")
     p.add_argument("--json", type=Path, help="also write the rows here")
     args = p.parse_args(argv)
 
-    rows = [] if args.no_baseline else [baseline(args.seconds, args.episodes, args.seed)]
+    rows = [] if args.no_baseline else [baseline(args.seconds, args.episodes, args.seed, args.randomize)]
     with tempfile.TemporaryDirectory() as tmp:
         for w in args.workers:
-            rows.append(run(args.episodes, args.seconds, w, args.seed, args.start_method, Path(tmp)))
+            rows.append(run(args.episodes, args.seconds, w, args.seed, args.start_method, Path(tmp), args.randomize))
 
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"dmpc collect, Go2: {args.episodes} episodes x {args.seconds:g} s, "
-                        f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    table = Table(title=f"dmpc collect, Go2: {args.episodes} episodes x {args.seconds:g} s, randomize "
+                        f"{args.randomize:g}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
     for col in ("mode", "workers", "episodes", "steps", "wall s", "steps/s", "episodes/min", "CPU s", "steps/CPU-s",
                 "falls", "file MB"):
         table.add_column(col, justify="left" if col == "mode" else "right")
