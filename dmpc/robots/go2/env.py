@@ -183,8 +183,8 @@ class ImpactConfig(StrictModel):
         fall = pendulum_fall_time(angle, length)
         if not value >= fall:
             raise PydanticCustomError(
-                "time", "the strike at {t} s needs a release {f:.3f} s earlier, before the episode starts",
-                {"t": value, "f": fall},
+                "time", "the strike at {t} s needs a release {f} s earlier, before the episode starts",
+                {"t": value, "f": f"{fall:.3f}"},
             )
         return value
 
