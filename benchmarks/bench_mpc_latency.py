@@ -3,6 +3,8 @@
     python benchmarks/bench_mpc_latency.py                          # toy point mass, N = 16, CPU
     python benchmarks/bench_mpc_latency.py --configs A D E C --threads 1 --ticks 400
     python benchmarks/bench_mpc_latency.py --checkpoint runs/go2 --task tasks/walk.yaml --device cuda
+    python benchmarks/bench_mpc_latency.py --checkpoint dmpc/assets/go2_walk --task tasks/walk.yaml --configs E \
+        --threads 1 --ticks 800 --switch-every 100000 --profile 25      # torch.profiler top-ops table
 
 Configs (replan margin D, cached steps m, refresh on command change):
     A  D=0, m=0                (every plan cold, plan-and-wait)
@@ -31,6 +33,12 @@ default) computes each plan synchronously; ``--mode realtime`` runs the loop at 
 the planner on its own thread and also reports deadline misses. ``max Hz`` is the control rate at
 which the p99 plan still fits in the D-tick margin (1000 D / p99); it is '-' for D = 0, where the
 loop waits for every plan.
+
+``--profile ROWS`` runs torch.profiler over the ticks after the warm-up plans and prints the top
+ROWS operators by self CPU time, plus the share of the plans spent in the model, the reward
+(guidance and ranking), the projection and the prior tail (``record_function`` labels put on those
+callables by this script; the sampler itself is not changed). Use ``--switch-every`` larger than
+``--ticks`` so that only the first plan is cold.
 """
 
 from __future__ import annotations
@@ -213,14 +221,21 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str,
     if cfg.cache_skip >= scheduler.num_inference_steps:
         raise DmpcError(f"config {cfg.name}: m={cfg.cache_skip} needs more than {scheduler.num_inference_steps} steps")
     sampler = setup.make_sampler(scheduler)
+    if args.profile:
+        label_callables(sampler)
     ctrl = MPCController(sampler, setup.layout, setup.horizon, cfg.replan_margin, cfg.cache_skip, cfg.cache_refresh,
                          0, args.mode, args.seed, command_field=setup.command_field if cfg.cache_refresh else None)
     s, cmd = setup.command(0, setup.initial_state(args.envs))
     period = 1.0 / args.rate
+    prof: Any = None
+    start_profile = (args.skip_plans + 1) * max(1, setup.horizon - cfg.replan_margin)
     with ctrl:
         ctrl.reset(s, command=cmd)
         next_tick = time.perf_counter()
         for t in range(args.ticks):
+            if args.profile and t == start_profile:
+                prof = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
+                prof.__enter__()
             s, cmd = setup.command(t, s)
             a = ctrl.act(s, command=cmd)
             s = setup.next_state(ctrl, s, a, t)
@@ -230,6 +245,9 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str,
                 if delay > 0:
                     time.sleep(delay)
         st = ctrl.stats()
+    if prof is not None:
+        prof.__exit__(None, None, None)
+        print_profile(prof, cfg, args.profile, len(st["latency_ms"]) - args.skip_plans - 1)
     lat = np.asarray(st["latency_ms"][args.skip_plans:])
     cold = np.asarray(st["latency_cold"][args.skip_plans:], dtype=bool)
     if lat.size == 0:
@@ -246,6 +264,54 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str,
         "max_hz": 1000.0 * cfg.replan_margin / p99 if cfg.replan_margin > 0 else math.nan,
         "misses": st["deadline_misses"], "stale": st["stale_ticks"], "non_finite": st["non_finite_plans"],
     }
+
+
+PROFILE_LABELS = ("plan", "model.forward", "reward", "projection", "prior_tail")
+
+
+def label_callables(sampler: Any) -> None:
+    """Wrap the sampler's model, reward, projection and prior tail in ``record_function`` labels (profiling only)."""
+    rf = torch.profiler.record_function
+
+    def labelled(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def call(*a: Any, **kw: Any) -> Any:
+            with rf(name):
+                return fn(*a, **kw)
+        return call
+
+    model = sampler.wrapper.model
+    model.forward = labelled("model.forward", model.forward)
+    sampler.reward = labelled("reward", sampler.reward)
+    sampler.plan = labelled("plan", sampler.plan)
+    sampler.prior_tail = labelled("prior_tail", sampler.prior_tail)
+    if sampler.constraints is not None:
+        sampler.constraints.project = labelled("projection", sampler.constraints.project)
+
+
+def print_profile(prof: Any, cfg: Config, rows: int, plans: int) -> None:
+    events = prof.key_averages()
+    labelled = {e.key: e for e in events if e.key in PROFILE_LABELS}
+    print(f"\n--- torch.profiler, config {cfg.name}: {plans} plans (about) after the warm-up ---")
+    plan = labelled.get("plan")
+    if plan is not None and plan.count:
+        total = plan.cpu_time_total
+        print(f"{'label':<16}{'calls':>7}{'ms per plan':>13}{'share of plan':>15}")
+        for name in PROFILE_LABELS:
+            e = labelled.get(name)
+            if e is not None:
+                print(f"{name:<16}{e.count:>7}{e.cpu_time_total / 1e3 / plan.count:>13.3f}"
+                      f"{e.cpu_time_total / total:>15.1%}")
+        print("(reward includes the guidance gradient's forward; its backward shows as autograd ops below)")
+    ops = sorted((e for e in events if e.key not in PROFILE_LABELS), key=lambda e: -e.self_cpu_time_total)
+    self_total = sum(e.self_cpu_time_total for e in events)
+    n = max(1, plan.count if plan is not None else plans)
+    print("\n| op | calls per plan | self ms per plan | share of self CPU |\n|---|---|---|---|")
+    for e in ops[:rows]:
+        print(f"| {e.key} | {e.count / n:.0f} | {e.self_cpu_time_total / 1e3 / n:.3f} | "
+              f"{e.self_cpu_time_total / self_total:.1%} |")
+    label_self = sum(e.self_cpu_time_total for e in events if e.key in PROFILE_LABELS)
+    print(f"| (Python between ops, inside the labels) | - | {label_self / 1e3 / n:.3f} | "
+          f"{label_self / self_total:.1%} |")
 
 
 def fmt(x: float, spec: str = ".1f") -> str:
@@ -271,6 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
+                    help="torch.profiler over the ticks after the warm-up: print the top ROWS ops (0: off)")
     toy = ap.add_argument_group("toy model")
     toy.add_argument("--horizon", type=int, default=11, help="H")
     toy.add_argument("--steps", type=int, default=10, help="K, DDPM steps")
