@@ -11,10 +11,12 @@ token and given as an extra token that every step can attend to.
 
 Speed. The encoder layers are ``nn.TransformerEncoderLayer`` modules (so checkpoints hold their
 usual parameter names), but without dropout the forward pass runs them through :func:`_layer`,
-which pads the sequence to a multiple of 16 tokens and masks the padding out of the attention:
-PyTorch's CPU softmax is ~10x slower over 13 keys than over 16, and that made up a quarter of a
-16-candidate forward pass (``python benchmarks/bench_model.py``). The output is the same as the
-modules' own forward to float precision (tests/test_unet.py).
+which pads the attention's keys and values to a multiple of 16 and masks the padding out: PyTorch's
+CPU softmax is ~10x slower over 13 keys than over 16, and that made up a quarter of a 16-candidate
+forward pass (``python benchmarks/bench_model.py``). Only the keys are padded: the linear layers,
+norms and queries run on the L+1 real tokens (padding the whole sequence spent 3/16 of every GEMM
+on padding; 0.92x the time at B = 16 and 128 in eager mode, the same output bit for bit). The
+output is the same as the modules' own forward to float precision (tests/test_unet.py).
 """
 
 from __future__ import annotations
@@ -61,12 +63,9 @@ class TrajectoryTransformer(Denoiser):
             n = h.shape[1]
             padded = -(-n // PAD_TOKENS) * PAD_TOKENS
             mask = h.new_zeros(1, 1, padded)  # additive attention bias over the keys: -inf on padding
-            if padded > n:
-                mask[..., n:] = float("-inf")
-                h = torch.cat([h, h.new_zeros(h.shape[0], padded - n, h.shape[2])], dim=1)
+            mask[..., n:] = float("-inf")
             for layer in self.encoder.layers:
                 h = _layer(layer, h, mask)
-            h = h[:, :n]
         return self.out(self.norm(h[:, 1:]))
 
 
@@ -76,16 +75,19 @@ PAD_TOKENS = 16
 def _layer(layer: nn.TransformerEncoderLayer, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """One pre-norm encoder layer without dropout, from the module's own parameters; (B, T, W) -> (B, T, W).
 
-    ``mask`` (1, 1, T) is added to the attention logits of every query (0 for real keys, -inf for padding).
+    ``mask`` (1, 1, P) with P >= T is added to the attention logits of every query: 0 for the T real
+    keys, -inf for the P - T zero keys (and values) appended so that the softmax runs over P.
     """
     B, T, W = x.shape
+    P = mask.shape[-1]
     attn = layer.self_attn
     heads = attn.num_heads
     y = F.layer_norm(x, (W,), layer.norm1.weight, layer.norm1.bias, layer.norm1.eps)
     qkv = F.linear(y, attn.in_proj_weight, attn.in_proj_bias).view(B, T, 3, heads, W // heads)
-    q, k, v = qkv.permute(2, 0, 3, 1, 4).reshape(3, B * heads, T, W // heads)  # each (B*heads, T, W/heads)
-    logits = torch.baddbmm(mask, q, k.transpose(1, 2), alpha=1.0 / math.sqrt(W // heads))
-    o = torch.bmm(torch.softmax(logits, dim=-1), v).view(B, heads, T, -1).transpose(1, 2).reshape(B, T, W)
+    qkv = qkv.permute(2, 0, 3, 1, 4).reshape(3, B * heads, T, W // heads)  # q, k, v, each (B*heads, T, W/heads)
+    kv = F.pad(qkv[1:], (0, 0, 0, P - T))  # k, v with P - T zero keys appended: (2, B*heads, P, W/heads)
+    logits = torch.baddbmm(mask, qkv[0], kv[0].transpose(1, 2), alpha=1.0 / math.sqrt(W // heads))
+    o = torch.bmm(torch.softmax(logits, dim=-1), kv[1]).view(B, heads, T, -1).transpose(1, 2).reshape(B, T, W)
     x = x + F.linear(o, attn.out_proj.weight, attn.out_proj.bias)
     y = F.layer_norm(x, (W,), layer.norm2.weight, layer.norm2.bias, layer.norm2.eps)
     return x + layer.linear2(F.gelu(layer.linear1(y)))
