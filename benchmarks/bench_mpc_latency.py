@@ -34,6 +34,13 @@ the planner on its own thread and also reports deadline misses. ``max Hz`` is th
 which the p99 plan still fits in the D-tick margin (1000 D / p99); it is '-' for D = 0, where the
 loop waits for every plan.
 
+Ratios, from the same run: ``fwd ms`` is the model's forward at B = E N through the planner's own
+path (``--compile``), the median of 100 calls timed before and after the config's run (their mean);
+``fwd/floor`` divides it by its FLOP floor (the forward's FLOPs, counted by torch's FlopCounterMode,
+over the GEMM rate of one 256^3 float32 matmul measured at start); ``plan/model`` is the median over
+the warm plans (all plans when none is warm) of latency / (model calls x forward), where a plan's
+model calls are its denoising steps at B = E N plus, for a warm plan, the prior tail's call at B = E.
+
 ``--profile ROWS`` runs torch.profiler over the ticks after the warm-up plans and prints the top
 ROWS operators by self CPU time, plus the share of the plans spent in the model, the reward
 (guidance and ranking), the projection and the prior tail (``record_function`` labels put on those
@@ -55,6 +62,7 @@ import numpy as np
 import torch
 
 from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, Scheduler
+from dmpc.diffusion.compiled import CHECKED_CALLS, COMPILE_MODES, compiled_denoiser
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout, Trajectory
 from dmpc.mpc import MPCController
@@ -216,11 +224,67 @@ def checkpoint_setup(args: argparse.Namespace, device: torch.device) -> Setup:
 
 
 # -- running ------------------------------------------------------------------------------------------
-def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str, Any]:
+GEMM_N = 256
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def gemm_gflops(device: torch.device, repeats: int = 200) -> float:
+    """This machine's float32 GEMM rate now: one GEMM_N^3 matmul, median of ``repeats``; GFLOP/s."""
+    a = torch.randn(GEMM_N, GEMM_N, device=device)
+    b = torch.randn(GEMM_N, GEMM_N, device=device)
+    times = []
+    for i in range(repeats + 10):
+        _sync(device)
+        t = time.perf_counter()
+        a @ b
+        _sync(device)
+        if i >= 10:
+            times.append(time.perf_counter() - t)
+    return 2 * GEMM_N**3 / float(np.median(times)) / 1e9
+
+
+def forward_flops(model: torch.nn.Module, batch: int, horizon: int, dim: int, device: torch.device) -> int:
+    """FLOPs of one model forward at ``batch`` (torch's FlopCounterMode: matmuls, convolutions, attention)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    eager = getattr(model, "eager", model)
+    x = torch.randn(batch, horizon, dim, device=device)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        eager(x, torch.ones(batch, dtype=torch.long, device=device))
+    return int(counter.get_total_flops())
+
+
+def forward_ms(model: torch.nn.Module, batch: int, horizon: int, dim: int, device: torch.device,
+               repeats: int = 100) -> float:
+    """Median wall ms of one forward of ``model`` (the planner's own path, compiled or not) at ``batch``."""
+    x = torch.randn(batch, horizon, dim, device=device)
+    k = torch.full((batch,), 5, dtype=torch.long, device=device)
+    times = []
+    with torch.no_grad():
+        for i in range(repeats + CHECKED_CALLS + 3):
+            _sync(device)
+            t = time.perf_counter()
+            model(x, k)
+            _sync(device)
+            if i >= CHECKED_CALLS + 3:
+                times.append(time.perf_counter() - t)
+    return float(np.median(times)) * 1e3
+
+
+def run_config(setup: Setup, cfg: Config, args: argparse.Namespace, gemm: float) -> dict[str, Any]:
     scheduler = inference_scheduler(setup.train_scheduler, cfg.ddim_steps)
     if cfg.cache_skip >= scheduler.num_inference_steps:
         raise DmpcError(f"config {cfg.name}: m={cfg.cache_skip} needs more than {scheduler.num_inference_steps} steps")
     sampler = setup.make_sampler(scheduler)
+    model, E = setup.wrapper.model, args.envs
+    B, L, D = E * sampler.n_candidates, setup.horizon + 1, setup.layout.dim
+    device = setup.wrapper.device
+    floor_ms = forward_flops(model, B, L, D, device) / gemm / 1e6
+    fwd_before = (forward_ms(model, B, L, D, device), forward_ms(model, E, L, D, device))
     if args.profile:
         label_callables(sampler)
     ctrl = MPCController(sampler, setup.layout, setup.horizon, cfg.replan_margin, cfg.cache_skip, cfg.cache_refresh,
@@ -248,12 +312,16 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str,
     if prof is not None:
         prof.__exit__(None, None, None)
         print_profile(prof, cfg, args.profile, len(st["latency_ms"]) - args.skip_plans - 1)
+    fwd_after = (forward_ms(model, B, L, D, device), forward_ms(model, E, L, D, device))
+    fwd_b, fwd_e = ((a + b) / 2 for a, b in zip(fwd_before, fwd_after, strict=True))
     lat = np.asarray(st["latency_ms"][args.skip_plans:])
     cold = np.asarray(st["latency_cold"][args.skip_plans:], dtype=bool)
     if lat.size == 0:
         raise DmpcError(f"config {cfg.name}: no plans left after skipping {args.skip_plans}; raise --ticks")
     n_steps = scheduler.num_inference_steps
     steps = np.where(cold, n_steps, n_steps - cfg.cache_skip)
+    tails = (~cold) & (sampler.warm_tail == "prior")  # a warm plan's prior tail: one more call on E rows
+    model_ms = steps * fwd_b + tails * fwd_e  # (plans,) the model calls of each plan x the measured forward
     p99 = float(np.percentile(lat, 99))
     return {
         "config": cfg.name, "what": cfg.describe(), "plans": int(lat.size), "cold": int(cold.sum()),
@@ -263,6 +331,8 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str,
         "warm_p99": float(np.percentile(lat[~cold], 99)) if (~cold).any() else math.nan,
         "max_hz": 1000.0 * cfg.replan_margin / p99 if cfg.replan_margin > 0 else math.nan,
         "misses": st["deadline_misses"], "stale": st["stale_ticks"], "non_finite": st["non_finite_plans"],
+        "fwd": fwd_b, "fwd_e": fwd_e, "floor": floor_ms, "plan_model": float(np.median(lat / model_ms)),
+        "warm_plan_model": float(np.median(lat[~cold] / model_ms[~cold])) if (~cold).any() else math.nan,
     }
 
 
@@ -337,6 +407,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--compile", choices=list(COMPILE_MODES), default="auto",
+                    help="the denoiser's inference path (planner.compile); auto = trace")
     ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
                     help="torch.profiler over the ticks after the warm-up: print the top ROWS ops (0: off)")
     toy = ap.add_argument_group("toy model")
@@ -356,16 +428,21 @@ def main(argv: list[str] | None = None) -> int:
         if args.envs < 1 or args.ticks < 1 or args.switch_every < 1 or args.rate <= 0:
             raise DmpcError("--envs, --ticks, --switch-every and --rate must be positive")
         setup = checkpoint_setup(args, device) if args.checkpoint else toy_setup(args, device)
+        setup.wrapper.model = compiled_denoiser(setup.wrapper.model, args.compile)  # the samplers share it
+        gemm = gemm_gflops(device)
         n = args.candidates or "task"
         print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, mode {args.mode}, "
               f"E={args.envs}, N={n}, H={setup.horizon}, {args.ticks} ticks, command change every "
               f"{args.switch_every} ticks, first {args.skip_plans} plans skipped")
-        rows = [run_config(setup, CONFIGS[c], args) for c in args.configs]
+        print(f"denoiser path {args.compile}; GEMM rate {gemm:.1f} GFLOP/s (one {GEMM_N}^3 float32 matmul, median "
+              f"of 200, measured at start)")
+        rows = [run_config(setup, CONFIGS[c], args, gemm) for c in args.configs]
     except DmpcError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     head = (f"{'cfg':<4}{'setting':<30}{'plans':>6}{'cold':>6}{'steps':>7}{'p50 ms':>9}{'p99 ms':>9}{'mean':>8}"
-            f"{'cold p50':>10}{'warm p50':>10}{'warm p99':>10}{'max Hz':>8}")
+            f"{'cold p50':>10}{'warm p50':>10}{'warm p99':>10}{'max Hz':>8}{'fwd ms':>8}{'fwd/floor':>10}"
+            f"{'plan/model':>11}")
     if args.mode == "realtime":
         head += f"{'misses':>8}{'stale':>7}"
     print(head)
@@ -373,7 +450,8 @@ def main(argv: list[str] | None = None) -> int:
         line = (f"{r['config']:<4}{r['what']:<30}{r['plans']:>6}{r['cold']:>6}{r['steps']:>7.1f}{fmt(r['p50']):>9}"
                 f"{fmt(r['p99']):>9}{fmt(r['mean']):>8}{fmt(r['cold_p50']):>10}{fmt(r['warm_p50']):>10}"
                 f"{fmt(r['warm_p99']):>10}"
-                f"{fmt(r['max_hz'], '.0f'):>8}")
+                f"{fmt(r['max_hz'], '.0f'):>8}{r['fwd']:>8.2f}{r['fwd'] / r['floor']:>10.2f}"
+                f"{r['warm_plan_model'] if (r['cold'] < r['plans']) else r['plan_model']:>11.2f}")
         if args.mode == "realtime":
             line += f"{r['misses']:>8}{r['stale']:>7}"
         print(line)

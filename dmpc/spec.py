@@ -56,6 +56,10 @@ class PlannerSpec(_Strict):
     device: str = Field("auto", description="'auto', 'cpu', 'cuda' or 'cuda:N'")
     cpu_threads: int | None = Field(1, ge=1, description="torch intra-op threads when planning on the CPU "
                                                          "(None: torch's default); small batches run best on 1")
+    compile: Literal["auto", "eager", "trace", "compile"] = Field(
+        "auto", description="the denoiser's inference path: auto (= trace, measured fastest on the CPU), eager, "
+                            "trace (torch.jit.trace) or compile (torch.compile, ~60 s to build); a compiled path "
+                            "that fails to build or disagrees with eager by > 1e-5 falls back to eager")
 
     @model_validator(mode="after")
     def _check(self) -> PlannerSpec:

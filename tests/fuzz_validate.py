@@ -19,6 +19,7 @@ KEYS = [
     "planner.horizon", "planner.n_candidates", "planner.scheduler", "planner.steps", "planner.guidance",
     "planner.guidance_scale", "planner.projection", "planner.replan_margin", "planner.cache_skip",
     "planner.cache_refresh", "planner.warm_tail", "planner.refresh_every", "planner.device", "planner.cpu_threads",
+    "planner.compile",
     "planner.n_candidate", "run.episodes", "run.seconds", "run.num_envs", "run.live", "run.video",
     "run.weight_schedule", "run.weight_schedule.tracking", "run.output_dir",
     "rewards.tracking.weight", "rewards.tracking.term", "rewards.tracking.params.sigma", "rewards.tracking.params",

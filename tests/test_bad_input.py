@@ -203,6 +203,7 @@ CASES: list[tuple[str, list[str], str]] = [
     ("replan-margin", ["validate", WALK, "planner.replan_margin=6", NC], "replan_margin"),
     ("warm-tail", ["validate", WALK, "planner.warm_tail=banana", NC], "planner.warm_tail"),
     ("cpu-threads", ["validate", WALK, "planner.cpu_threads=0", NC], "planner.cpu_threads"),
+    ("compile", ["validate", WALK, "planner.compile=fast", NC], "'auto', 'eager', 'trace' or 'compile'"),
     ("device-unknown", ["validate", WALK, "planner.device=banana"], "planner.device: unknown device"),
     ("device-no-cuda", ["validate", WALK, "planner.device=cuda:7"], "planner.device"),
     ("preset-unknown", ["validate", WALK, "planner=config_Z", NC], "config_Z"),

@@ -628,5 +628,8 @@ def test_latency_benchmark_runs(capsys: pytest.CaptureFixture[str], repo: object
     assert set(rows) == {"A", "C", "E"}
     # plans: A every 11 ticks (reset + 3), E every 8 ticks (reset + 4), cold at reset and after the goal
     # jump at tick 20 (so (2 x 10 + 3 x 3) / 5 = 5.8 steps a plan)
-    plans_cold_steps = {c: r[-10:-7] for c, r in rows.items()}  # the 10 numeric columns end each row
+    plans_cold_steps = {c: r[-13:-10] for c, r in rows.items()}  # the 13 numeric columns end each row
     assert plans_cold_steps == {"A": ["4", "4", "10.0"], "C": ["4", "4", "3.0"], "E": ["5", "2", "5.8"]}
+    for r in rows.values():  # forward ms, forward / FLOP floor, plan / (model calls x forward): measured ratios
+        fwd, floor_ratio, plan_ratio = (float(v) for v in r[-3:])
+        assert fwd > 0 and floor_ratio > 0 and plan_ratio > 0

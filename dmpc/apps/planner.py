@@ -18,6 +18,8 @@ import torch
 from dmpc import robots
 from dmpc.assets import ASSETS
 from dmpc.device import resolve_device
+from dmpc.diffusion.compiled import CompiledDenoiser, compiled_denoiser
+from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.schedulers import DDIMScheduler, Scheduler
 from dmpc.errors import DmpcError
 from dmpc.io.checkpoint import LoadedCheckpoint, check_layout, checkpoint_paths, load_checkpoint
@@ -190,8 +192,15 @@ def build_planner(task: Task, loaded: LoadedCheckpoint) -> Planner:
     if device.type == "cpu" and p.cpu_threads is not None:
         torch.set_num_threads(p.cpu_threads)
     objective = task.build_objective(loaded.layout, loaded.horizon + 1, loaded.dt, device=str(device))
+    wrapper = loaded.wrapper
+    if p.compile != "eager":  # the same weights and normalizer, the forward traced or compiled
+        model = compiled_denoiser(loaded.wrapper.model, p.compile)
+        if isinstance(model, CompiledDenoiser) and not model.eager.training:  # built now, not in the first plans
+            E = task.spec.run.num_envs
+            model.prepare((p.n_candidates * E, E), device, loaded.wrapper.dtype)
+        wrapper = DenoiserWrapper(model, loaded.wrapper.normalizer)
     sampler = DiffusionSampler(
-        loaded.wrapper, make_scheduler(task, loaded), objective.reward, objective.constraints, loaded.layout,
+        wrapper, make_scheduler(task, loaded), objective.reward, objective.constraints, loaded.layout,
         loaded.dt, n_candidates=p.n_candidates, guidance_scale=p.guidance_scale, guidance=p.guidance,
         projection=p.projection, warm_tail=p.warm_tail)
     return Planner(sampler=sampler, objective=objective, layout=loaded.layout, horizon=loaded.horizon,

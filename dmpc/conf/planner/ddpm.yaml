@@ -17,3 +17,4 @@ warm_tail: prior
 refresh_every: 0
 device: auto
 cpu_threads: 1
+compile: auto
