@@ -43,7 +43,8 @@ def test_traced_forward_matches_eager_within_tolerance(name: str) -> None:
                 out, ref = fast(x, k), model(x, k)
                 assert (out - ref).abs().max() <= TOLERANCE
     assert fast.mode == "trace" and fast.failure is None
-    assert len(fast._graphs) == 3  # one graph per batch size
+    assert len(fast._graphs) == 3  # checked for each batch size ...
+    assert len({id(g) for g in fast._graphs.values()}) == 1  # ... one trace serves them all
 
 
 def test_auto_is_trace_and_eager_is_the_module_itself() -> None:

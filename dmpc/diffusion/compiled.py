@@ -13,8 +13,9 @@ Modes (``planner.compile``):
              0.92x and 0.69x after a 60 s build; the traced output equals the eager one bit for bit
              (``python benchmarks/bench_compile.py``, docs/runtime.md)
 
-The compiled forward is built on the first call for each input signature (batch size, dtype,
-device), and its first ``CHECKED_CALLS`` calls on each signature are also run eagerly and compared
+The compiled forward is built on the first call (one trace, shared by the batch sizes it passes the
+checks on; traced again for a size it fails), and for each input signature (batch size, dtype,
+device) its first ``CHECKED_CALLS`` calls on each signature are also run eagerly and compared
 (in the sampler these are two different steps k and inputs): the eager output is returned until then,
 and the graph is kept only when every compared output agrees within ``TOLERANCE`` (absolute, in
 normalized units). When building, running or a check fails, one line names the mode and the reason
@@ -90,15 +91,16 @@ class CompiledDenoiser(Denoiser):
         try:
             if graph is None:
                 graph = self._build(x_k, k)
+                try:
+                    self._check(graph, x_k, k, ref)
+                except Exception:
+                    if graph is not self._compiled or self.mode != "trace" or len(self._graphs) == 0:
+                        raise
+                    graph = self._build(x_k, k, fresh=True)  # the shared trace does not fit this batch size
+                    self._check(graph, x_k, k, ref)
                 self._graphs[sig], self._checks_left[sig] = graph, CHECKED_CALLS
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                out = graph(x_k, k)
-            if out.shape != ref.shape:
-                raise DmpcError(f"output shape {tuple(out.shape)}, eager {tuple(ref.shape)}")
-            err = float((out - ref).abs().max()) if ref.numel() else 0.0
-            if not err <= TOLERANCE:  # also catches NaN
-                raise DmpcError(f"output differs from eager by {err:.1e} (tolerance {TOLERANCE:.0e})")
+            else:
+                self._check(graph, x_k, k, ref)
         except Exception as exc:  # noqa: BLE001 - any failure of the compiled path means eager, with a notice
             lines = str(exc).strip().splitlines()
             self.fall_back(f"{type(exc).__name__}: {lines[0] if lines else ''} (batch {sig[0]}, {sig[1]}, {sig[2]})")
@@ -106,14 +108,31 @@ class CompiledDenoiser(Denoiser):
         self._checks_left[sig] -= 1
         return ref
 
-    def _build(self, x_k: torch.Tensor, k: torch.Tensor) -> Forward:
+    @staticmethod
+    def _check(graph: Forward, x_k: torch.Tensor, k: torch.Tensor, ref: torch.Tensor) -> None:
+        """Raise unless ``graph(x_k, k)`` matches the eager output ``ref`` within TOLERANCE."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out = graph(x_k, k)
+        if out.shape != ref.shape:
+            raise DmpcError(f"output shape {tuple(out.shape)}, eager {tuple(ref.shape)}")
+        err = float((out - ref).abs().max()) if ref.numel() else 0.0
+        if not err <= TOLERANCE:  # also catches NaN
+            raise DmpcError(f"output differs from eager by {err:.1e} (tolerance {TOLERANCE:.0e})")
+
+    def _build(self, x_k: torch.Tensor, k: torch.Tensor, fresh: bool = False) -> Forward:
+        """The graph for x_k's signature: one trace (or one torch.compile) shared by every batch size that
+        it passes the checks on (a trace records the batch size symbolically); ``fresh``: trace anew."""
         with warnings.catch_warnings():  # the tracer's shape warnings and torch.jit's deprecation notice
             warnings.simplefilter("ignore")
-            if self.mode == "trace":
-                return torch.jit.trace(self.eager, (x_k, k), check_trace=False)  # type: ignore[no-any-return]
-            if self._compiled is None:
-                self._compiled = torch.compile(self.eager, dynamic=False)  # type: ignore[assignment]
-            assert self._compiled is not None
+            if self._compiled is None or fresh:
+                if self.mode == "trace":
+                    graph: Forward = torch.jit.trace(self.eager, (x_k, k), check_trace=False)
+                else:
+                    graph = torch.compile(self.eager, dynamic=False)  # type: ignore[assignment]
+                if fresh:
+                    return graph
+                self._compiled = graph
             return self._compiled
 
     def prepare(self, batch_sizes: tuple[int, ...], device: torch.device, dtype: torch.dtype) -> None:
@@ -136,6 +155,7 @@ class CompiledDenoiser(Denoiser):
         self.mode = "eager"
         self._graphs.clear()
         self._checks_left.clear()
+        self._compiled = None
 
 
 def compiled_denoiser(model: Denoiser, mode: str) -> Denoiser:
