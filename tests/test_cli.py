@@ -38,3 +38,21 @@ def test_validate_bad_input_is_one_line_exit_2(repo: Path) -> None:
         assert "Traceback" not in out.stderr
         assert len(out.stderr.strip().splitlines()) == 1, out.stderr
         assert out.stderr.startswith("dmpc validate: error: ")
+
+
+def test_validate_imports_no_physics_solver_or_compiler(repo: Path) -> None:
+    """`dmpc validate` plans once (torch) but needs no MuJoCo, cvxpy, scipy or torch._dynamo: each of
+    them cost 0.5-2.4 s of its start (python -X importtime), so they are imported where they are used."""
+    import os
+    import subprocess
+    import sys
+
+    heavy = ("mujoco", "cvxpy", "scipy", "torch._dynamo")
+    code = ("import contextlib, io, sys\nfrom dmpc.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()):\n"
+            f"    rc = main(['validate', {str(repo / 'tasks/walk.yaml')!r}])\n"
+            f"print(rc, sorted(m for m in {heavy!r} if m in sys.modules))\n")
+    env = {**os.environ, "PYTHONPATH": str(repo), "PYTHONDONTWRITEBYTECODE": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[-2] == "0 []", out.stdout

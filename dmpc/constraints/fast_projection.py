@@ -26,16 +26,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
 import torch
-from scipy.sparse.csgraph import connected_components
 
 from dmpc.constraints.admm import AdmmSettings, BallRows, BatchedADMM
 from dmpc.constraints.chain import ChainEngine
 from dmpc.errors import DmpcError
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -210,6 +211,9 @@ class FastProjector:
         lo_a, hi_a = np.concatenate(lo), np.concatenate(hi)
         ctr_a, rad_a = np.concatenate(center), np.concatenate(radius)
         gid, p_a = np.concatenate(group_id), np.concatenate(p_of)
+        import scipy.sparse as sp  # here, not at import: validating a task needs no scipy
+        from scipy.sparse.csgraph import connected_components
+
         uniq, var = np.unique(ent, return_inverse=True)
         V = uniq.size
         A = sp.coo_matrix((val, (row, var)), shape=(M, V)).tocsr()

@@ -52,7 +52,9 @@ class SinusoidalEmbedding(nn.Module):
         if dim < 2 or dim % 2:
             raise DmpcError(f"sinusoidal embedding width must be even and >= 2, got {dim}")
         half = dim // 2
-        freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32) / half)
+        # on the CPU explicitly: under build_model's meta-device probe an arange would run torch's Python
+        # decomposition, whose first use imports torch._dynamo (1-2 s of every CLI start)
+        freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device="cpu") / half)
         self.register_buffer("freqs", freqs, persistent=False)
 
     def forward(self, k: torch.Tensor) -> torch.Tensor:

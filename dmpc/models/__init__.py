@@ -77,7 +77,9 @@ def build_model(name: str, horizon: int, dim: int, **kwargs: Any) -> nn.Module:
     bound.apply_defaults()
     full = {k: _jsonable(v) for k, v in bound.arguments.items() if k not in ("horizon", "dim")}
     try:
-        with torch.device("meta"):  # count the parameters first, so a huge width fails here, not in malloc
+        # count the parameters first, so a huge width fails here, not in malloc; the random state is kept,
+        # as a module may draw a small tensor on the CPU even under the meta device
+        with torch.random.fork_rng(devices=[]), torch.device("meta"):
             probe = cls(int(horizon), int(dim), **full)
         n = sum(p.numel() for p in probe.parameters())
         if n > MAX_PARAMETERS:

@@ -45,7 +45,9 @@ class TrajectoryTransformer(Denoiser):
         self.step_embed = nn.Sequential(SinusoidalEmbedding(width), nn.Linear(width, 2 * width), nn.Mish(),
                                         nn.Linear(2 * width, width))
         self.inp = nn.Linear(dim, width)
-        self.pos = nn.Parameter(torch.randn(1, horizon, width) * 0.02)
+        # drawn on the CPU even under build_model's meta-device probe: a scalar multiply of a meta tensor runs
+        # torch's Python decomposition, whose first use imports torch._dynamo (1-2 s of every CLI start)
+        self.pos = nn.Parameter(torch.randn(1, horizon, width, device="cpu") * 0.02)
         layer = nn.TransformerEncoderLayer(width, heads, ff_mult * width, dropout, activation="gelu",
                                            batch_first=True, norm_first=True)
         self.encoder = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)

@@ -23,7 +23,7 @@ ROBOT = RobotEntry(
     description="Go2-class quadruped (12 joints, PD position control at 50 Hz) in MuJoCo",
     env="dmpc.robots.go2.env:Go2Env",
     vec_env="dmpc.robots.go2.env:Go2VecEnv",
-    config="dmpc.robots.go2.env:Go2Config",
+    config="dmpc.robots.go2.config:Go2Config",
     layout="dmpc.robots.go2.constants:layout",
     checkpoint=ASSETS / "go2_walk",
     recipe="dmpc.robots.go2.recipe:Go2Recipe",
@@ -52,7 +52,7 @@ if "gymnasium" in sys.modules:
 _LAZY = {
     "Go2Env": "dmpc.robots.go2.env",
     "Go2VecEnv": "dmpc.robots.go2.env",
-    "Go2Config": "dmpc.robots.go2.env",
+    "Go2Config": "dmpc.robots.go2.config",
     "Demonstrator": "dmpc.robots.go2.demonstrator",
     "BatchedDemonstrator": "dmpc.robots.go2.demonstrator",
     "layout": "dmpc.robots.go2.constants",

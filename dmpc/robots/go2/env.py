@@ -29,144 +29,23 @@ A dataset row for step t is ``concat(info_t["state"], a_t)`` where ``a_t`` is th
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import gymnasium
 import mujoco
 import numpy as np
-import pydantic
-from pydantic_core import PydanticCustomError
 
 from dmpc.errors import DmpcError
 from dmpc.robots.go2 import constants as C
 from dmpc.robots.go2 import randomization as R
-from dmpc.robots.go2.randomization import RandomizationConfig, Range, StrictModel
-
-Vec3 = tuple[float, float, float]
-Segment = tuple[float, float, float, float]  # (duration_s, vx, vy, yaw_rate)
-
-# The paper's omni-directional deployment test: forward, then forward while turning, then backward.
-PAPER_SCHEDULE: tuple[Segment, ...] = ((3.0, 0.8, 0.0, 0.0), (3.0, 0.5, 0.0, 1.0), (3.0, -0.8, 0.0, 0.0))
-
-
-class CommandConfig(StrictModel):
-    """Velocity command: ``fixed`` value, ``random`` (one sample per episode) or a ``schedule``.
-
-    A schedule is a list of ``(duration_s, vx, vy, yaw_rate)`` segments; after the last segment its
-    command is held.
-    """
-
-    section: ClassVar[str] = "command"
-
-    mode: Literal["fixed", "random", "schedule"] = "fixed"
-    value: Vec3 = (0.5, 0.0, 0.0)
-    vx: Range = (-1.0, 1.0)
-    vy: Range = (-0.5, 0.5)
-    yaw: Range = (-1.0, 1.0)
-    schedule: list[Segment] = list(PAPER_SCHEDULE)
-
-    @pydantic.field_validator("vx", "vy", "yaw")
-    @classmethod
-    def _range(cls, value: Range) -> Range:
-        return R._check_range(value)  # type: ignore[return-value]
-
-    @pydantic.field_validator("schedule")
-    @classmethod
-    def _schedule(cls, value: list[Segment]) -> list[Segment]:
-        for seg in value:
-            if not seg[0] > 0:
-                raise PydanticCustomError("schedule", "segment durations must be positive, got {d}", {"d": seg[0]})
-        return value
-
-    @pydantic.model_validator(mode="after")
-    def _nonempty(self) -> CommandConfig:
-        if self.mode == "schedule" and not self.schedule:
-            raise ValueError("mode 'schedule' needs at least one segment in 'schedule'")
-        return self
-
-    def at(self, t: float) -> np.ndarray:
-        """Scheduled command at time ``t`` (s) since reset."""
-        acc = 0.0
-        for dur, vx, vy, yaw in self.schedule:
-            acc += dur
-            if t < acc - 1e-9:
-                return np.array([vx, vy, yaw])
-        return np.array(self.schedule[-1][1:])
-
-
-class PushConfig(StrictModel):
-    """External pushes: at each time in ``times_s`` the base velocity jumps by ``speed`` along ``direction``.
-
-    ``direction`` is (x, y) in the heading frame (yaw-aligned; (0, 1) pushes the robot to its left) or
-    in the world frame (``frame: world``).
-    """
-
-    section: ClassVar[str] = "push"
-
-    times_s: list[float] = []
-    speed: float = pydantic.Field(0.5, ge=0.0)
-    direction: tuple[float, float] = (0.0, 1.0)
-    frame: Literal["heading", "world"] = "heading"
-
-    @pydantic.field_validator("direction")
-    @classmethod
-    def _dir(cls, value: tuple[float, float]) -> tuple[float, float]:
-        if math.hypot(*value) < 1e-9:
-            raise PydanticCustomError("direction", "direction must be a non-zero (x, y) vector", {})
-        return value
-
-    @pydantic.field_validator("times_s")
-    @classmethod
-    def _times(cls, value: list[float]) -> list[float]:
-        if any(t < 0 for t in value):
-            raise PydanticCustomError("times", "push times must be non-negative", {})
-        return sorted(value)
-
-
-class Go2Config(StrictModel):
-    """Everything that defines a Go2 env. Unknown keys are refused (extra='forbid')."""
-
-    section: ClassVar[str] = ""
-
-    kp: float = pydantic.Field(C.DEFAULT_KP, ge=0.0)
-    kd: float = pydantic.Field(C.DEFAULT_KD, ge=0.0)
-    action_scale: float = pydantic.Field(C.ACTION_SCALE, gt=0.0)
-    action_clip: float = pydantic.Field(C.ACTION_CLIP, gt=0.0)
-    control_dt: float = pydantic.Field(C.CONTROL_DT, gt=0.0)
-    sim_dt: float = pydantic.Field(C.SIM_DT, gt=0.0, le=0.01)
-    episode_length_s: float = pydantic.Field(20.0, gt=0.0)
-    terrain: Literal["flat", "slope", "rough"] = "flat"
-    slope_deg: float = pydantic.Field(10.0, ge=0.0, le=30.0)
-    rough_height: float = pydantic.Field(0.04, ge=0.0, le=0.15)
-    terrain_seed: int = 0
-    friction: float = pydantic.Field(1.0, ge=R.FRICTION_FLOOR)  # nominal sliding friction
-    latency_s: float = pydantic.Field(0.0, ge=0.0, le=0.2)  # nominal proprioceptive latency
-    command: CommandConfig = CommandConfig()
-    push: PushConfig = PushConfig()
-    randomization: RandomizationConfig = RandomizationConfig()
-    min_base_height: float = pydantic.Field(0.10, ge=0.0)  # fall if the trunk gets lower (m above ground)
-    max_tilt: float = pydantic.Field(1.0, gt=0.0, le=math.pi)  # fall if the trunk tilts more (rad)
-    terminate_on_contact: bool = True  # fall if trunk, head, a hip or a thigh touches the ground
-    tracking_sigma: float = pydantic.Field(0.25, gt=0.0)
-    reward_lin: float = 1.0
-    reward_yaw: float = 0.5
-    reward_alive: float = 0.2
-
-    @pydantic.model_validator(mode="after")
-    def _timing(self) -> Go2Config:
-        ratio = self.control_dt / self.sim_dt
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise ValueError(f"sim_dt {self.sim_dt} must divide control_dt {self.control_dt} into whole substeps")
-        return self
-
-    @property
-    def decimation(self) -> int:
-        return int(round(self.control_dt / self.sim_dt))
-
-    @property
-    def max_steps(self) -> int:
-        return int(round(self.episode_length_s / self.control_dt))
-
+from dmpc.robots.go2.config import (  # noqa: F401 - re-exported: the env's config lives there (no MuJoCo)
+    PAPER_SCHEDULE,
+    CommandConfig,
+    Go2Config,
+    PushConfig,
+    Segment,
+    Vec3,
+)
 
 # ------------------------------------------------------------------------------------------------
 # model

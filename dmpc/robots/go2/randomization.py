@@ -15,14 +15,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
-import mujoco
 import numpy as np
 import pydantic
 from pydantic_core import PydanticCustomError
 
 from dmpc.errors import DmpcError
+
+if TYPE_CHECKING:
+    import mujoco
 
 FRICTION_FLOOR = 0.05
 
@@ -197,6 +199,8 @@ class NominalModel:
 
 def apply(model: mujoco.MjModel, data: mujoco.MjData, nominal: NominalModel, params: DomainParams) -> None:
     """Write ``params`` into ``model`` (trunk mass and CoM, friction of every geom)."""
+    import mujoco  # here, not at import: the config classes above are read without MuJoCo
+
     t = nominal.trunk_id
     model.body_mass[t] = nominal.body_mass + params.added_mass
     model.body_ipos[t] = nominal.body_ipos + params.com_offset
