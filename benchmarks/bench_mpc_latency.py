@@ -407,8 +407,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--compile", choices=list(COMPILE_MODES), default="auto",
-                    help="the denoiser's inference path (planner.compile); auto = trace")
+    ap.add_argument("--compile", nargs="+", choices=list(COMPILE_MODES), default=["auto"],
+                    help="the denoiser's inference path(s) (planner.compile; auto = trace); with several, each "
+                         "config runs under each in turn and the table adds their warm p50 ratio")
     ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
                     help="torch.profiler over the ticks after the warm-up: print the top ROWS ops (0: off)")
     toy = ap.add_argument_group("toy model")
@@ -428,26 +429,32 @@ def main(argv: list[str] | None = None) -> int:
         if args.envs < 1 or args.ticks < 1 or args.switch_every < 1 or args.rate <= 0:
             raise DmpcError("--envs, --ticks, --switch-every and --rate must be positive")
         setup = checkpoint_setup(args, device) if args.checkpoint else toy_setup(args, device)
-        setup.wrapper.model = compiled_denoiser(setup.wrapper.model, args.compile)  # the samplers share it
+        eager = setup.wrapper.model
         gemm = gemm_gflops(device)
         n = args.candidates or "task"
         print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, mode {args.mode}, "
               f"E={args.envs}, N={n}, H={setup.horizon}, {args.ticks} ticks, command change every "
               f"{args.switch_every} ticks, first {args.skip_plans} plans skipped")
-        print(f"denoiser path {args.compile}; GEMM rate {gemm:.1f} GFLOP/s (one {GEMM_N}^3 float32 matmul, median "
-              f"of 200, measured at start)")
-        rows = [run_config(setup, CONFIGS[c], args, gemm) for c in args.configs]
+        print(f"denoiser paths {', '.join(args.compile)}; GEMM rate {gemm:.1f} GFLOP/s (one {GEMM_N}^3 float32 "
+              f"matmul, median of 200, measured at start)")
+        rows = []
+        for c in args.configs:
+            for mode in args.compile:  # each config under every path in turn, so the ratios come from one run
+                setup.wrapper.model = compiled_denoiser(eager, mode)  # the samplers share the wrapper
+                rows.append({**run_config(setup, CONFIGS[c], args, gemm), "path": mode})
     except DmpcError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    head = (f"{'cfg':<4}{'setting':<30}{'plans':>6}{'cold':>6}{'steps':>7}{'p50 ms':>9}{'p99 ms':>9}{'mean':>8}"
+    head = (f"{'cfg':<4}{'path':<7}{'setting':<30}{'plans':>6}{'cold':>6}{'steps':>7}{'p50 ms':>9}{'p99 ms':>9}"
+            f"{'mean':>8}"
             f"{'cold p50':>10}{'warm p50':>10}{'warm p99':>10}{'max Hz':>8}{'fwd ms':>8}{'fwd/floor':>10}"
             f"{'plan/model':>11}")
     if args.mode == "realtime":
         head += f"{'misses':>8}{'stale':>7}"
     print(head)
     for r in rows:
-        line = (f"{r['config']:<4}{r['what']:<30}{r['plans']:>6}{r['cold']:>6}{r['steps']:>7.1f}{fmt(r['p50']):>9}"
+        line = (f"{r['config']:<4}{r['path']:<7}{r['what']:<30}{r['plans']:>6}{r['cold']:>6}{r['steps']:>7.1f}"
+                f"{fmt(r['p50']):>9}"
                 f"{fmt(r['p99']):>9}{fmt(r['mean']):>8}{fmt(r['cold_p50']):>10}{fmt(r['warm_p50']):>10}"
                 f"{fmt(r['warm_p99']):>10}"
                 f"{fmt(r['max_hz'], '.0f'):>8}{r['fwd']:>8.2f}{r['fwd'] / r['floor']:>10.2f}"
@@ -457,6 +464,13 @@ def main(argv: list[str] | None = None) -> int:
         print(line)
         if r["non_finite"]:
             print(f"    config {r['config']}: {r['non_finite']} non-finite plan(s)")
+    if len(args.compile) > 1:
+        first, rest = args.compile[0], args.compile[1:]
+        for c in args.configs:
+            by = {r["path"]: r for r in rows if r["config"] == c}
+            key = "warm_p50" if not math.isnan(by[first]["warm_p50"]) else "p50"
+            ratios = ", ".join(f"{first} / {m} = {by[first][key] / by[m][key]:.2f}" for m in rest)
+            print(f"config {c}: {key.replace('_', ' ')} {ratios}")
     return 0
 
 

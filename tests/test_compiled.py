@@ -183,3 +183,17 @@ def test_prepare_builds_and_checks_the_graphs_ahead() -> None:
     x, k = _inputs(8)
     with torch.no_grad():
         assert (fast(x, k) - model(x, k)).abs().max() <= TOLERANCE
+
+
+def test_large_cpu_batches_run_in_chunks_with_the_same_output(monkeypatch: pytest.MonkeyPatch) -> None:
+    from dmpc.diffusion import compiled
+
+    monkeypatch.setattr(compiled, "CPU_CHUNK", 4)
+    model = _model("transformer")
+    fast = compiled_denoiser(model, "trace")
+    x, k = _inputs(11)
+    with torch.no_grad():
+        for _ in range(CHECKED_CALLS + 1):
+            out = fast(x, k)
+        assert (out - model(x, k)).abs().max() <= TOLERANCE
+    assert sorted(sig[0] for sig in fast._graphs) == [3, 4]  # two chunks of 4 rows and one of 3

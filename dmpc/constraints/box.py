@@ -62,8 +62,7 @@ class Box(ExpressibleSet):
         require_finite(tau, self.name)
         with torch.no_grad():
             x = self._cols(tau.detach())
-            lo = torch.as_tensor(self.low, dtype=x.dtype, device=x.device)
-            hi = torch.as_tensor(self.high, dtype=x.dtype, device=x.device)
+            lo, hi = self._bounds(x)
             out = torch.clamp(x, lo, hi)
             if self.rate is not None and self.pair_steps:
                 r = torch.as_tensor(self.rate, dtype=x.dtype, device=x.device)
@@ -77,6 +76,16 @@ class Box(ExpressibleSet):
 
     def project_fast(self, tau: torch.Tensor) -> torch.Tensor:
         return self.project(tau)
+
+    def _bounds(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(low, high) as tensors of x's dtype and device, made once per dtype and device (not per call)."""
+        cache: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, torch.Tensor]] = self.__dict__.setdefault(
+            "_bounds_cache", {})
+        key = (x.dtype, x.device)
+        if key not in cache:
+            cache[key] = (torch.as_tensor(self.low, dtype=x.dtype, device=x.device),
+                          torch.as_tensor(self.high, dtype=x.dtype, device=x.device))
+        return cache[key]
 
     def blocks(self) -> list[RowBlock]:
         out = []
@@ -111,8 +120,7 @@ class Box(ExpressibleSet):
 
     def violation(self, tau: torch.Tensor) -> torch.Tensor:
         x = self._cols(tau)
-        lo = torch.as_tensor(self.low, dtype=x.dtype, device=x.device)
-        hi = torch.as_tensor(self.high, dtype=x.dtype, device=x.device)
+        lo, hi = self._bounds(x)
         v = torch.maximum(lo - x, x - hi).clamp_min(0.0).flatten(1).amax(-1)
         if self.rate is not None and self.pair_steps:
             xc = tau[..., list(self.sel.cols)]

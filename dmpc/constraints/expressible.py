@@ -105,20 +105,39 @@ class ExpressibleSet(ConstraintSet):
         check_nonempty([self], self.horizon, self.name)
 
     # -- helpers for subclasses -----------------------------------------------------------------
+    def _index(self) -> tuple[slice | list[int], slice | list[int] | None]:
+        """(columns, steps) as slices where they are contiguous (views, no gather), else lists; steps None
+        when every step is selected. Cached: the selection never changes."""
+        cached = getattr(self, "_index_cache", None)
+        if cached is None:
+            cols, steps = list(self.sel.cols), list(self.sel.steps)
+            cached = (_as_slice(cols), None if len(steps) == self.horizon else _as_slice(steps))
+            self._index_cache = cached
+        return cached
+
     def _cols(self, tau: torch.Tensor) -> torch.Tensor:
-        """(B, S, k): the selected columns at the selected steps."""
-        x = tau[..., list(self.sel.cols)]
-        if len(self.sel.steps) != self.horizon:
-            x = x[:, list(self.sel.steps)]
-        return x
+        """(B, S, k): the selected columns at the selected steps (a view of ``tau`` when both are contiguous)."""
+        cols, steps = self._index()
+        x = tau[..., cols]
+        return x if steps is None else x[:, steps]
 
     def _put(self, tau: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """tau with the selected entries replaced by ``x`` (B, S, k)."""
         out = tau.detach().clone()
-        cols = torch.as_tensor(self.sel.cols, device=tau.device)
-        if len(self.sel.steps) == self.horizon:
+        cols, steps = self._index()
+        if steps is None:
             out[..., cols] = x.to(tau.dtype)
+        elif isinstance(steps, slice) and isinstance(cols, slice):
+            out[:, steps, cols] = x.to(tau.dtype)
         else:
-            steps = torch.as_tensor(self.sel.steps, device=tau.device)
-            out[:, steps[:, None], cols[None, :]] = x.to(tau.dtype)
+            s_idx = torch.as_tensor(list(self.sel.steps), device=tau.device)
+            c_idx = torch.as_tensor(list(self.sel.cols), device=tau.device)
+            out[:, s_idx[:, None], c_idx[None, :]] = x.to(tau.dtype)
         return out
+
+
+def _as_slice(idx: list[int]) -> slice | list[int]:
+    """``idx`` as a slice when it is a run of consecutive integers, else as it is."""
+    if idx and idx == list(range(idx[0], idx[0] + len(idx))):
+        return slice(idx[0], idx[0] + len(idx))
+    return idx

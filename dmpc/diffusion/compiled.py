@@ -42,6 +42,9 @@ COMPILE_MODES: tuple[str, ...] = get_args(CompileMode)
 AUTO: str = "trace"  # what "auto" means: the fastest to run and to build, measured on the CPU (see above)
 TOLERANCE = 1e-5
 CHECKED_CALLS = 2  # calls per signature also run eagerly and compared before the graph is trusted
+# Rows per forward call on the CPU: at B = 2048 (E = 128 envs x 16 candidates) the go2_walk forward ran in
+# 573 ms in one call and 306 / 310 / 351 ms in chunks of 64 / 128 / 256 rows (activations that stay in cache).
+CPU_CHUNK = 128
 
 Forward = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 Signature = tuple[int, torch.dtype, torch.device]
@@ -74,10 +77,23 @@ class CompiledDenoiser(Denoiser):
         self._compiled: Forward | None = None
 
     def forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """(B, H, D), (B,) -> (B, H, D) x0 prediction; the compiled graph when it applies, else eager."""
+        """(B, H, D), (B,) -> (B, H, D) x0 prediction; the compiled graph when it applies, else eager.
+
+        On the CPU a batch larger than ``CPU_CHUNK`` rows runs in chunks of that many rows (their
+        activations stay in cache; the rows are independent, so the output is the same).
+        """
         if self.mode == "eager" or torch.is_grad_enabled() or self.eager.training:
             return self.eager(x_k, k)
         self.check_input(x_k, k)
+        B = x_k.shape[0]
+        if x_k.device.type == "cpu" and B > CPU_CHUNK:
+            out = torch.empty_like(x_k)
+            for i in range(0, B, CPU_CHUNK):
+                out[i:i + CPU_CHUNK] = self._forward(x_k[i:i + CPU_CHUNK], k[i:i + CPU_CHUNK])
+            return out
+        return self._forward(x_k, k)
+
+    def _forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         sig = (int(x_k.shape[0]), x_k.dtype, x_k.device)
         graph = self._graphs.get(sig)
         if graph is not None and self._checks_left.get(sig, 0) == 0:
