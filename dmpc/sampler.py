@@ -40,7 +40,7 @@ from typing import Any, Literal, Protocol
 
 import torch
 
-from dmpc.constraints.base import ConstraintSet
+from dmpc.constraints.base import ConstraintSet, all_finite
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 from dmpc.errors import DmpcError, NonFiniteError
@@ -267,7 +267,7 @@ class DiffusionSampler:
             # 1. reverse step: x0 prediction by the model, then the scheduler's k -> k_prev update
             x_k = wrapper.normalize(tau)  # (B, H, D) normalized
             x0_pred = wrapper.model(x_k, k_vec)  # (B, H, D) normalized
-            ok_model &= torch.isfinite(x0_pred).all()
+            ok_model &= all_finite(x0_pred)
             tau = wrapper.unnormalize(sch.step(x0_pred, k, x_k, generator))  # (B, H, D) physical, step k_prev
 
             # 2. reward guidance: tau += lambda * Sigma_k * scale^2 * grad R(tau)   (skipped where Sigma_k = 0)
@@ -290,7 +290,7 @@ class DiffusionSampler:
         # 5. rank the N candidates of each environment by R(tau^0)
         out = self._evaluate(tau, None)
         total = out.total.detach()
-        flags = torch.stack([ok_model, ok_grad, torch.isfinite(tau).all(), torch.isfinite(total).all()]).tolist()
+        flags = torch.stack([ok_model, ok_grad, all_finite(tau), all_finite(total)]).tolist()
         if not all(flags):
             where = ["the model's x0 prediction", "the reward gradient", "the trajectory", "the reward"]
             bad = ", ".join(w for w, f in zip(where, flags, strict=True) if not f)

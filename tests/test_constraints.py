@@ -425,3 +425,17 @@ def test_nan_plan_through_a_builtin_projection_is_a_failed_plan() -> None:
     with pytest.raises(NonFinitePlanError) as exc:
         sampler.plan(torch.zeros(2, 4), generator=torch.Generator().manual_seed(0))
     assert isinstance(exc.value.__cause__, NonFiniteError) and str(exc.value.__cause__).startswith("force_box: ")
+
+
+def test_all_finite_agrees_with_isfinite_all() -> None:
+    from dmpc.constraints.base import all_finite
+
+    g = torch.Generator().manual_seed(0)
+    for trial in range(60):
+        shape = (3, 5, 7) if trial % 3 else (9, 30, 20)  # both sides of the small-tensor shortcut
+        x = torch.randn(*shape, generator=g, dtype=torch.float64 if trial % 2 else torch.float32)
+        for _ in range(trial % 4):  # 0-3 bad entries: NaN, +inf, -inf
+            i = int(torch.randint(0, x.numel(), (1,), generator=g))
+            x.view(-1)[i] = (float("nan"), float("inf"), -float("inf"))[int(torch.randint(0, 3, (1,), generator=g))]
+        assert bool(all_finite(x)) == bool(torch.isfinite(x).all())
+    assert bool(all_finite(torch.zeros(0, 3))) and bool(all_finite(torch.arange(4)))

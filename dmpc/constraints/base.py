@@ -32,12 +32,25 @@ class ConstraintSet(ABC):
         """Raise DmpcError when C is empty. Called once when the task loads."""
 
 
+def all_finite(x: torch.Tensor) -> torch.Tensor:
+    """0-dim bool tensor: no NaN/inf in ``x`` (no host sync). Same answer as ``torch.isfinite(x).all()``,
+    from one min/max reduction (NaN propagates through both, an inf ends up in one): on this CPU 13 us
+    instead of 30 us at (16, 12, 60), 0.17 instead of 1.0 ms at (512, 12, 60), 0.8 instead of 9.6 ms at
+    (2048, 12, 60)."""
+    if x.numel() == 0 or not x.dtype.is_floating_point:
+        return torch.ones((), dtype=torch.bool, device=x.device)
+    if x.numel() < 4096:  # tiny (the (B,) rewards): fewer operators wins
+        return torch.isfinite(x).all()
+    lo, hi = torch.aminmax(x)
+    return torch.isfinite(lo) & torch.isfinite(hi)
+
+
 def require_finite(tau: torch.Tensor, name: str) -> None:
     """Raise :class:`~dmpc.errors.NonFiniteError` naming the constraint when ``tau`` has a NaN/inf entry.
 
     The sampler turns it into a failed plan. One reduction when the trajectory is finite.
     """
-    if bool(torch.isfinite(tau).all()):
+    if bool(all_finite(tau)):
         return
     bad = (~torch.isfinite(tau)).nonzero()
     b, t, c = (int(i) for i in bad[0][:3]) if bad.shape[1] >= 3 else (int(bad[0][0]), 0, 0)

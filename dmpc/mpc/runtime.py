@@ -79,6 +79,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 
+from dmpc.constraints.base import all_finite
 from dmpc.errors import DmpcError, PlanFailure
 from dmpc.layout import Layout
 from dmpc.mpc.plan_buffer import PlanBuffer
@@ -544,7 +545,7 @@ class MPCController:
                 traj = result.trajectory
                 if not isinstance(traj, torch.Tensor):
                     raise DmpcError(f"the sampler's result has no trajectory tensor ({type(traj).__name__})")
-                finite = bool(torch.isfinite(traj).all())  # also waits for the device to finish the plan
+                finite = bool(all_finite(traj))  # also waits for the device to finish the plan
                 traj = traj.detach().to(buffer_dev)
             except BaseException as exc:  # noqa: BLE001 - handed to the control thread, which re-raises all but NaN
                 result, traj, error = None, None, exc
