@@ -3,6 +3,8 @@
     python benchmarks/bench_mpc_latency.py                          # toy point mass, N = 16, CPU
     python benchmarks/bench_mpc_latency.py --configs A D E C --threads 1 --ticks 400
     python benchmarks/bench_mpc_latency.py --checkpoint runs/go2 --task tasks/walk.yaml --device cuda
+    python benchmarks/bench_mpc_latency.py --checkpoint dmpc/assets/go2_walk --task tasks/walk.yaml --configs E \
+        --threads 1 --ticks 800 --switch-every 100000 --profile 25      # torch.profiler top-ops table
 
 Configs (replan margin D, cached steps m, refresh on command change):
     A  D=0, m=0                (every plan cold, plan-and-wait)
@@ -31,6 +33,19 @@ default) computes each plan synchronously; ``--mode realtime`` runs the loop at 
 the planner on its own thread and also reports deadline misses. ``max Hz`` is the control rate at
 which the p99 plan still fits in the D-tick margin (1000 D / p99); it is '-' for D = 0, where the
 loop waits for every plan.
+
+Ratios, from the same run: ``fwd ms`` is the model's forward at B = E N through the planner's own
+path (``--compile``), the median of 100 calls timed before and after the config's run (their mean);
+``fwd/floor`` divides it by its FLOP floor (the forward's FLOPs, counted by torch's FlopCounterMode,
+over the GEMM rate of one 256^3 float32 matmul measured at start); ``plan/model`` is the median over
+the warm plans (all plans when none is warm) of latency / (model calls x forward), where a plan's
+model calls are its denoising steps at B = E N plus, for a warm plan, the prior tail's call at B = E.
+
+``--profile ROWS`` runs torch.profiler over the ticks after the warm-up plans and prints the top
+ROWS operators by self CPU time, plus the share of the plans spent in the model, the reward
+(guidance and ranking), the projection and the prior tail (``record_function`` labels put on those
+callables by this script; the sampler itself is not changed). Use ``--switch-every`` larger than
+``--ticks`` so that only the first plan is cold.
 """
 
 from __future__ import annotations
@@ -47,6 +62,7 @@ import numpy as np
 import torch
 
 from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, Scheduler
+from dmpc.diffusion.compiled import CHECKED_CALLS, COMPILE_MODES, compiled_denoiser
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout, Trajectory
 from dmpc.mpc import MPCController
@@ -208,19 +224,82 @@ def checkpoint_setup(args: argparse.Namespace, device: torch.device) -> Setup:
 
 
 # -- running ------------------------------------------------------------------------------------------
-def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str, Any]:
+GEMM_N = 256
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def gemm_gflops(device: torch.device, repeats: int = 200) -> float:
+    """This machine's float32 GEMM rate now: one GEMM_N^3 matmul, median of ``repeats``; GFLOP/s."""
+    a = torch.randn(GEMM_N, GEMM_N, device=device)
+    b = torch.randn(GEMM_N, GEMM_N, device=device)
+    times = []
+    for i in range(repeats + 10):
+        _sync(device)
+        t = time.perf_counter()
+        a @ b
+        _sync(device)
+        if i >= 10:
+            times.append(time.perf_counter() - t)
+    return 2 * GEMM_N**3 / float(np.median(times)) / 1e9
+
+
+def forward_flops(model: torch.nn.Module, batch: int, horizon: int, dim: int, device: torch.device) -> int:
+    """FLOPs of one model forward at ``batch`` (torch's FlopCounterMode: matmuls, convolutions, attention)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    eager = getattr(model, "eager", model)
+    x = torch.randn(batch, horizon, dim, device=device)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        eager(x, torch.ones(batch, dtype=torch.long, device=device))
+    return int(counter.get_total_flops())
+
+
+def forward_ms(model: torch.nn.Module, batch: int, horizon: int, dim: int, device: torch.device,
+               repeats: int = 100) -> float:
+    """Median wall ms of one forward of ``model`` (the planner's own path, compiled or not) at ``batch``."""
+    x = torch.randn(batch, horizon, dim, device=device)
+    k = torch.full((batch,), 5, dtype=torch.long, device=device)
+    times = []
+    with torch.no_grad():
+        for i in range(repeats + CHECKED_CALLS + 3):
+            _sync(device)
+            t = time.perf_counter()
+            model(x, k)
+            _sync(device)
+            if i >= CHECKED_CALLS + 3:
+                times.append(time.perf_counter() - t)
+    return float(np.median(times)) * 1e3
+
+
+def run_config(setup: Setup, cfg: Config, args: argparse.Namespace, gemm: float) -> dict[str, Any]:
     scheduler = inference_scheduler(setup.train_scheduler, cfg.ddim_steps)
     if cfg.cache_skip >= scheduler.num_inference_steps:
         raise DmpcError(f"config {cfg.name}: m={cfg.cache_skip} needs more than {scheduler.num_inference_steps} steps")
     sampler = setup.make_sampler(scheduler)
+    model, E = setup.wrapper.model, args.envs
+    B, L, D = E * sampler.n_candidates, setup.horizon + 1, setup.layout.dim
+    device = setup.wrapper.device
+    floor_ms = forward_flops(model, B, L, D, device) / gemm / 1e6
+    fwd_before = (forward_ms(model, B, L, D, device), forward_ms(model, E, L, D, device))
+    if args.profile:
+        label_callables(sampler)
     ctrl = MPCController(sampler, setup.layout, setup.horizon, cfg.replan_margin, cfg.cache_skip, cfg.cache_refresh,
                          0, args.mode, args.seed, command_field=setup.command_field if cfg.cache_refresh else None)
     s, cmd = setup.command(0, setup.initial_state(args.envs))
     period = 1.0 / args.rate
+    prof: Any = None
+    start_profile = (args.skip_plans + 1) * max(1, setup.horizon - cfg.replan_margin)
     with ctrl:
         ctrl.reset(s, command=cmd)
         next_tick = time.perf_counter()
         for t in range(args.ticks):
+            if args.profile and t == start_profile:
+                prof = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
+                prof.__enter__()
             s, cmd = setup.command(t, s)
             a = ctrl.act(s, command=cmd)
             s = setup.next_state(ctrl, s, a, t)
@@ -230,12 +309,19 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str,
                 if delay > 0:
                     time.sleep(delay)
         st = ctrl.stats()
+    if prof is not None:
+        prof.__exit__(None, None, None)
+        print_profile(prof, cfg, args.profile, len(st["latency_ms"]) - args.skip_plans - 1)
+    fwd_after = (forward_ms(model, B, L, D, device), forward_ms(model, E, L, D, device))
+    fwd_b, fwd_e = ((a + b) / 2 for a, b in zip(fwd_before, fwd_after, strict=True))
     lat = np.asarray(st["latency_ms"][args.skip_plans:])
     cold = np.asarray(st["latency_cold"][args.skip_plans:], dtype=bool)
     if lat.size == 0:
         raise DmpcError(f"config {cfg.name}: no plans left after skipping {args.skip_plans}; raise --ticks")
     n_steps = scheduler.num_inference_steps
     steps = np.where(cold, n_steps, n_steps - cfg.cache_skip)
+    tails = (~cold) & (sampler.warm_tail == "prior")  # a warm plan's prior tail: one more call on E rows
+    model_ms = steps * fwd_b + tails * fwd_e  # (plans,) the model calls of each plan x the measured forward
     p99 = float(np.percentile(lat, 99))
     return {
         "config": cfg.name, "what": cfg.describe(), "plans": int(lat.size), "cold": int(cold.sum()),
@@ -245,7 +331,57 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace) -> dict[str,
         "warm_p99": float(np.percentile(lat[~cold], 99)) if (~cold).any() else math.nan,
         "max_hz": 1000.0 * cfg.replan_margin / p99 if cfg.replan_margin > 0 else math.nan,
         "misses": st["deadline_misses"], "stale": st["stale_ticks"], "non_finite": st["non_finite_plans"],
+        "fwd": fwd_b, "fwd_e": fwd_e, "floor": floor_ms, "plan_model": float(np.median(lat / model_ms)),
+        "warm_plan_model": float(np.median(lat[~cold] / model_ms[~cold])) if (~cold).any() else math.nan,
     }
+
+
+PROFILE_LABELS = ("plan", "model.forward", "reward", "projection", "prior_tail")
+
+
+def label_callables(sampler: Any) -> None:
+    """Wrap the sampler's model, reward, projection and prior tail in ``record_function`` labels (profiling only)."""
+    rf = torch.profiler.record_function
+
+    def labelled(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def call(*a: Any, **kw: Any) -> Any:
+            with rf(name):
+                return fn(*a, **kw)
+        return call
+
+    model = sampler.wrapper.model
+    model.forward = labelled("model.forward", model.forward)
+    sampler.reward = labelled("reward", sampler.reward)
+    sampler.plan = labelled("plan", sampler.plan)
+    sampler.prior_tail = labelled("prior_tail", sampler.prior_tail)
+    if sampler.constraints is not None:
+        sampler.constraints.project = labelled("projection", sampler.constraints.project)
+
+
+def print_profile(prof: Any, cfg: Config, rows: int, plans: int) -> None:
+    events = prof.key_averages()
+    labelled = {e.key: e for e in events if e.key in PROFILE_LABELS}
+    print(f"\n--- torch.profiler, config {cfg.name}: {plans} plans (about) after the warm-up ---")
+    plan = labelled.get("plan")
+    if plan is not None and plan.count:
+        total = plan.cpu_time_total
+        print(f"{'label':<16}{'calls':>7}{'ms per plan':>13}{'share of plan':>15}")
+        for name in PROFILE_LABELS:
+            e = labelled.get(name)
+            if e is not None:
+                print(f"{name:<16}{e.count:>7}{e.cpu_time_total / 1e3 / plan.count:>13.3f}"
+                      f"{e.cpu_time_total / total:>15.1%}")
+        print("(reward includes the guidance gradient's forward; its backward shows as autograd ops below)")
+    ops = sorted((e for e in events if e.key not in PROFILE_LABELS), key=lambda e: -e.self_cpu_time_total)
+    self_total = sum(e.self_cpu_time_total for e in events)
+    n = max(1, plan.count if plan is not None else plans)
+    print("\n| op | calls per plan | self ms per plan | share of self CPU |\n|---|---|---|---|")
+    for e in ops[:rows]:
+        print(f"| {e.key} | {e.count / n:.0f} | {e.self_cpu_time_total / 1e3 / n:.3f} | "
+              f"{e.self_cpu_time_total / self_total:.1%} |")
+    label_self = sum(e.self_cpu_time_total for e in events if e.key in PROFILE_LABELS)
+    print(f"| (Python between ops, inside the labels) | - | {label_self / 1e3 / n:.3f} | "
+          f"{label_self / self_total:.1%} |")
 
 
 def fmt(x: float, spec: str = ".1f") -> str:
@@ -271,6 +407,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--compile", nargs="+", choices=list(COMPILE_MODES), default=["auto"],
+                    help="the denoiser's inference path(s) (planner.compile; auto = trace); with several, each "
+                         "config runs under each in turn and the table adds their warm p50 ratio")
+    ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
+                    help="torch.profiler over the ticks after the warm-up: print the top ROWS ops (0: off)")
     toy = ap.add_argument_group("toy model")
     toy.add_argument("--horizon", type=int, default=11, help="H")
     toy.add_argument("--steps", type=int, default=10, help="K, DDPM steps")
@@ -288,29 +429,48 @@ def main(argv: list[str] | None = None) -> int:
         if args.envs < 1 or args.ticks < 1 or args.switch_every < 1 or args.rate <= 0:
             raise DmpcError("--envs, --ticks, --switch-every and --rate must be positive")
         setup = checkpoint_setup(args, device) if args.checkpoint else toy_setup(args, device)
+        eager = setup.wrapper.model
+        gemm = gemm_gflops(device)
         n = args.candidates or "task"
         print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, mode {args.mode}, "
               f"E={args.envs}, N={n}, H={setup.horizon}, {args.ticks} ticks, command change every "
               f"{args.switch_every} ticks, first {args.skip_plans} plans skipped")
-        rows = [run_config(setup, CONFIGS[c], args) for c in args.configs]
+        print(f"denoiser paths {', '.join(args.compile)}; GEMM rate {gemm:.1f} GFLOP/s (one {GEMM_N}^3 float32 "
+              f"matmul, median of 200, measured at start)")
+        rows = []
+        for c in args.configs:
+            for mode in args.compile:  # each config under every path in turn, so the ratios come from one run
+                setup.wrapper.model = compiled_denoiser(eager, mode)  # the samplers share the wrapper
+                rows.append({**run_config(setup, CONFIGS[c], args, gemm), "path": mode})
     except DmpcError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    head = (f"{'cfg':<4}{'setting':<30}{'plans':>6}{'cold':>6}{'steps':>7}{'p50 ms':>9}{'p99 ms':>9}{'mean':>8}"
-            f"{'cold p50':>10}{'warm p50':>10}{'warm p99':>10}{'max Hz':>8}")
+    head = (f"{'cfg':<4}{'path':<7}{'setting':<30}{'plans':>6}{'cold':>6}{'steps':>7}{'p50 ms':>9}{'p99 ms':>9}"
+            f"{'mean':>8}"
+            f"{'cold p50':>10}{'warm p50':>10}{'warm p99':>10}{'max Hz':>8}{'fwd ms':>8}{'fwd/floor':>10}"
+            f"{'plan/model':>11}")
     if args.mode == "realtime":
         head += f"{'misses':>8}{'stale':>7}"
     print(head)
     for r in rows:
-        line = (f"{r['config']:<4}{r['what']:<30}{r['plans']:>6}{r['cold']:>6}{r['steps']:>7.1f}{fmt(r['p50']):>9}"
+        line = (f"{r['config']:<4}{r['path']:<7}{r['what']:<30}{r['plans']:>6}{r['cold']:>6}{r['steps']:>7.1f}"
+                f"{fmt(r['p50']):>9}"
                 f"{fmt(r['p99']):>9}{fmt(r['mean']):>8}{fmt(r['cold_p50']):>10}{fmt(r['warm_p50']):>10}"
                 f"{fmt(r['warm_p99']):>10}"
-                f"{fmt(r['max_hz'], '.0f'):>8}")
+                f"{fmt(r['max_hz'], '.0f'):>8}{r['fwd']:>8.2f}{r['fwd'] / r['floor']:>10.2f}"
+                f"{r['warm_plan_model'] if (r['cold'] < r['plans']) else r['plan_model']:>11.2f}")
         if args.mode == "realtime":
             line += f"{r['misses']:>8}{r['stale']:>7}"
         print(line)
         if r["non_finite"]:
             print(f"    config {r['config']}: {r['non_finite']} non-finite plan(s)")
+    if len(args.compile) > 1:
+        first, rest = args.compile[0], args.compile[1:]
+        for c in args.configs:
+            by = {r["path"]: r for r in rows if r["config"] == c}
+            key = "warm_p50" if not math.isnan(by[first]["warm_p50"]) else "p50"
+            ratios = ", ".join(f"{first} / {m} = {by[first][key] / by[m][key]:.2f}" for m in rest)
+            print(f"config {c}: {key.replace('_', ' ')} {ratios}")
     return 0
 
 

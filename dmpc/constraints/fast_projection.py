@@ -26,16 +26,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
 import torch
-from scipy.sparse.csgraph import connected_components
 
 from dmpc.constraints.admm import AdmmSettings, BallRows, BatchedADMM
 from dmpc.constraints.chain import ChainEngine
 from dmpc.errors import DmpcError
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -161,6 +162,7 @@ class _AdmmGroup(_Group):
 def _stack_rows(blocks: Sequence[RowBlock], dim: int) -> tuple | None:
     """One row system for all blocks: (entries, A (CSR, unit interval rows, parallel rows merged), lo, hi,
     center, radius, ball group id (-1 = interval row), p); None when there are no rows."""
+    import scipy.sparse as sp  # here, not at import: validating a task needs no scipy
     rows, ents, vals = [], [], []
     lo, hi, center, radius, group_id, p_of = [], [], [], [], [], []
     offset = 0
@@ -210,6 +212,9 @@ def _stack_rows(blocks: Sequence[RowBlock], dim: int) -> tuple | None:
 def _components(A: sp.csr_matrix, gid: np.ndarray, n_vars: int) -> tuple[np.ndarray, np.ndarray]:
     """(component of each entry, component of each row) of the bipartite entry-row graph; a ball's rows
     are bound together."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
     M = A.shape[0]
     coo = A.tocoo()
     edges_r = [coo.row + n_vars]

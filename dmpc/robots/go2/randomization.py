@@ -50,15 +50,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
-import mujoco
 import numpy as np
 import pydantic
 from pydantic_core import PydanticCustomError
 
 from dmpc.errors import DmpcError
 from dmpc.robots.go2 import constants as C
+
+if TYPE_CHECKING:
+    import mujoco
 
 FRICTION_FLOOR = 0.05
 FRICTION_MODELS: tuple[str, ...] = ("isaac_average", "effective")
@@ -293,6 +295,8 @@ def apply(model: mujoco.MjModel, data: mujoco.MjData, nominal: NominalModel, par
     """Write ``params`` into ``model``: trunk mass and CoM, ``contact_friction`` into every robot geom's
     sliding friction (robot geoms out-prioritise the ground, so MuJoCo uses it as is) and
     ``ground_friction`` into the ground geoms'."""
+    import mujoco  # here, not at import: the config classes above are read without MuJoCo
+
     t = nominal.trunk_id
     model.body_mass[t] = nominal.body_mass + params.added_mass
     model.body_ipos[t] = nominal.body_ipos + params.com_offset
