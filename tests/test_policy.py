@@ -80,3 +80,16 @@ def test_a_prior_is_not_a_policy(repo: Path) -> None:
     res = run_cli("validate", str(repo / "tasks/walk.yaml"), "planner=diffusion_policy",
                   "planner.policy_checkpoint=go2_walk_small")
     assert res.returncode == 2 and "is not a diffusion policy" in res.stderr
+
+
+def test_the_shipped_policy_is_small_loads_by_name_and_walks(tmp_path: Path, repo: Path) -> None:
+    """dmpc/assets/go2_walk_policy (scripts/reproduce_checkpoint.sh policy): < 5 MB, a policy, walks 2 s."""
+    folder = repo / "dmpc" / "assets" / "go2_walk_policy"
+    assert sum(f.stat().st_size for f in folder.iterdir()) < 5_000_000
+    assert json.loads((folder / "checkpoint.json").read_text())["extra"]["kind"] == "diffusion_policy"
+    out = tmp_path / "dp"
+    res = run_cli("run", "walk", "planner=diffusion_policy", "planner.policy_checkpoint=go2_walk_policy",
+                  "run.seconds=2", "--out", str(out), "--no-live")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["falls"] == 0 and summary["distance"] > 0.3  # it walked forward at the 0.5 m/s command
