@@ -90,6 +90,8 @@ def main() -> None:
     p.add_argument("--columns", default=None, help="only the columns whose name contains one of these (comma list)")
     p.add_argument("--noise", action="store_true", help="add C1 R✗ C✗ with other seeds (the noise scale)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--override", nargs="*", default=[], help="extra task overrides for every cell (key=value), "
+                   "e.g. a calibrated weight: rewards.energy.weight=1.0")
     p.add_argument("--out", default="runs/bench/table1")
     p.add_argument("--docs", action="store_true", help="also write docs/table1.md")
     args = p.parse_args()
@@ -112,7 +114,7 @@ def main() -> None:
         raw[row], kept[row] = {}, {}
         ref: dict[str, Any] | None = None
         for col, col_ov in cols:
-            ov = [*row_ov, *col_ov, f"run.episodes={args.envs}", f"run.num_envs={args.envs}",
+            ov = [*row_ov, *col_ov, *args.override, f"run.episodes={args.envs}", f"run.num_envs={args.envs}",
                   f"run.seconds={seconds}", "run.live=false"]
             if not any(o.startswith("seed=") for o in ov):
                 ov.append(f"seed={args.seed}")
