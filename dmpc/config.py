@@ -68,12 +68,15 @@ def check_task_file(task_file: str | Path) -> Path:
     return path.resolve()
 
 
+def search_folders(task_file: Path) -> list[Path]:
+    """:func:`search_path` as folders on disk (the packaged entries resolved to dmpc/conf)."""
+    packaged = {PACKAGE_SEARCHPATH: PACKAGE_DIR, PACKAGE_TASKS: PACKAGE_TASK_DIR}
+    return [packaged.get(p) or Path(p.removeprefix("file://")) for p in search_path(task_file)]
+
+
 def _searched(task_file: Path) -> str:
     """The folders a defaults entry was looked for in, for the error of a missing one."""
-    folders = [p.removeprefix("file://") for p in search_path(task_file)]
-    folders = [str(PACKAGE_DIR) if f == PACKAGE_SEARCHPATH else str(PACKAGE_TASK_DIR) if f == PACKAGE_TASKS else f
-               for f in folders]
-    return "searched: " + ", ".join(folders)
+    return "searched: " + ", ".join(str(f) for f in search_folders(task_file))
 
 
 def _choices(message: str, task_file: Path) -> str:
@@ -82,8 +85,7 @@ def _choices(message: str, task_file: Path) -> str:
     if not found or "/" not in found.group(1):
         return ""
     group = found.group(1).rsplit("/", 1)[0].lstrip("/")
-    folders = [Path(p.removeprefix("file://")) for p in search_path(task_file) if p.startswith("file://")]
-    names = sorted({f.stem for d in [*folders, PACKAGE_DIR] for f in (d / group).glob("*.yaml")})
+    names = sorted({f.stem for d in search_folders(task_file) for f in (d / group).glob("*.yaml")})
     return f"; {group}/ has: {', '.join(names)}" if names else ""
 
 

@@ -182,11 +182,11 @@ class _Scores:
 
         The violation is also kept apart for the windows that start after :data:`SETTLE_S` (the
         robot starts where the env puts it, which may lie outside a tightened set)."""
-        starts = [s for arr in rows for s in range(0, len(arr) - H, H + 1)]
-        windows = [arr[s:s + H + 1] for arr in rows for s in range(0, len(arr) - H, H + 1)]
-        if not windows:
+        spans = [(arr, s) for arr in rows for s in range(0, len(arr) - H, H + 1)]
+        if not spans:
             return
-        tau = torch.as_tensor(np.stack(windows), dtype=torch.float32)
+        starts = [s for _, s in spans]
+        tau = torch.as_tensor(np.stack([arr[s:s + H + 1] for arr, s in spans]), dtype=torch.float32)
         try:
             out = self.objective.reward(Trajectory(tau, layout, dt))
             scored = [(out, tau, starts)]
