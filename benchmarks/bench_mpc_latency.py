@@ -62,7 +62,7 @@ import numpy as np
 import torch
 
 from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, Scheduler
-from dmpc.diffusion.compiled import CHECKED_CALLS, COMPILE_MODES, compiled_denoiser
+from dmpc.diffusion.compiled import CHECKED_CALLS, COMPILE_MODES, CompiledDenoiser, compiled_denoiser
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout, Trajectory
 from dmpc.mpc import MPCController
@@ -281,6 +281,8 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace, gemm: float)
         raise DmpcError(f"config {cfg.name}: m={cfg.cache_skip} needs more than {scheduler.num_inference_steps} steps")
     sampler = setup.make_sampler(scheduler)
     model, E = setup.wrapper.model, args.envs
+    sampler.reward_gradient.trace = isinstance(model, CompiledDenoiser)  # as build_planner: compiled, recorded
+    sampler.prepare_guidance(E)
     B, L, D = E * sampler.n_candidates, setup.horizon + 1, setup.layout.dim
     device = setup.wrapper.device
     floor_ms = forward_flops(model, B, L, D, device) / gemm / 1e6

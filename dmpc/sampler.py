@@ -65,6 +65,7 @@ from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 from dmpc.errors import DmpcError, NonFiniteError
 from dmpc.layout import Layout, Trajectory
 from dmpc.rewards.composite import RewardShapeError, gradient_problems
+from dmpc.rewards.gradient import CHECKED_CALLS, RewardGradient
 
 
 class NonFinitePlanError(NonFiniteError):
@@ -153,6 +154,7 @@ class DiffusionSampler:
         guidance_schedule: GuidanceSchedule = "constant",
         guidance_substeps: int = 2,
         guidance_last_step: bool = False,
+        trace_reward_gradient: bool = False,
     ) -> None:
         if layout.dim != wrapper.dim:
             raise DmpcError(f"layout has D = {layout.dim} columns but the model was built for {wrapper.dim}")
@@ -195,6 +197,7 @@ class DiffusionSampler:
         self.guidance_schedule = guidance_schedule
         self.guidance_substeps = guidance_substeps
         self.guidance_last_step = bool(guidance_last_step)
+        self.reward_gradient = RewardGradient(layout, dt, trace=trace_reward_gradient)
         self.projection = bool(projection)
         self.state_dim = len(state_idx)
         contiguous = state_idx == list(range(state_idx[0], state_idx[0] + len(state_idx)))
@@ -246,6 +249,22 @@ class DiffusionSampler:
         step = (self.guidance_scale * sigma_k) * self.wrapper.scale.square()  # (D,) physical covariance * lambda
         return tau + step * grad, torch.isfinite(grad).all()
 
+    def prepare_guidance(self, num_envs: int = 1) -> None:
+        """Record the reward gradient for B = N * ``num_envs`` rows now (modes ``x0`` / ``universal`` with the
+        recorded gradient on), on seeded trajectories of the prior's spread, so the first plans do not pay
+        for it; a reward that cannot be recorded falls back to autograd here, with its notice."""
+        if not (self.reward_gradient.trace and self.guidance and self.guidance_scale > 0.0
+                and self.guidance_mode != "paper"):
+            return
+        gen = torch.Generator(device=self.wrapper.device).manual_seed(0)
+        shape = (self.n_candidates * num_envs, self.horizon, self.layout.dim)
+        for _ in range(CHECKED_CALLS + 1):
+            x = torch.randn(shape, generator=gen, device=self.wrapper.device, dtype=self.wrapper.dtype)
+            try:
+                self.reward_gradient(self.reward, self.wrapper.unnormalize(x), self.guidance_norm == "term")
+            except Exception:  # noqa: BLE001 - a reward that fails here fails its plans, where it is reported
+                return
+
     def _check_gradients(self) -> None:
         """Refuse (guidance on) or warn about (guidance off) reward terms that have no gradient."""
         gen = torch.Generator(device=self.wrapper.device).manual_seed(0)
@@ -285,30 +304,20 @@ class DiffusionSampler:
                    pullback: Callable[[torch.Tensor], torch.Tensor] | None) -> torch.Tensor:
         """(B, H, D) normalized: the ascent direction of R at the normalized trajectory ``y``.
 
-        R is evaluated on ``y`` with s0 imposed (k = None: a clean estimate). ``pullback`` maps a
+        R is evaluated on ``y`` with s0 imposed (k = None: a clean estimate); each part's gradient
+        (:class:`~dmpc.rewards.gradient.RewardGradient`) is taken in physical units and carried to
+        ``y`` by the chain rule through the normalizer (times ``scale``). ``pullback`` maps a
         gradient with respect to ``y`` to one with respect to the model's input (universal mode).
         """
-        with torch.enable_grad():
-            leaf = y.detach().requires_grad_(True)
-            out = self._evaluate(self._impose_s0(self.wrapper.unnormalize(leaf).clone(), s0_rows), None)
-            weights = getattr(out, "weights", None)
-            if self.guidance_norm == "term" and isinstance(weights, dict) and getattr(out, "terms", None):
-                parts = [(w, out.terms[n]) for n, w in weights.items() if w != 0.0 and n in out.terms]
-            else:
-                parts = [(1.0, out.total)]
-            scale = sum(abs(w) for w, _ in parts) if self.guidance_norm == "term" else 1.0
-            parts = [(w, r) for w, r in parts if r.requires_grad]
-            if not parts:
-                raise DmpcError("guidance is on but the reward does not depend differentiably on the trajectory")
-            d = torch.zeros_like(y)
-            for i, (w, r) in enumerate(parts):
-                (g,) = torch.autograd.grad((w * r).sum(), leaf, retain_graph=i + 1 < len(parts), allow_unused=True)
-                if g is None:
-                    continue
-                g = self._free(pullback(g) if pullback is not None else g)
-                if self.guidance_norm != "none":
-                    g = g / g.flatten(1).norm(dim=1).clamp_min(1e-12).view(-1, 1, 1)
-                d = d + (abs(w) / scale) * g
+        tau = self._impose_s0(self.wrapper.unnormalize(y.detach()).clone(), s0_rows)
+        d = torch.zeros_like(y)
+        for share, g in self.reward_gradient(self.reward, tau, self.guidance_norm == "term"):
+            g = self._free(g * self.wrapper.scale)  # d tau / d y; the imposed entries do not depend on y
+            if pullback is not None:
+                g = self._free(pullback(g))
+            if self.guidance_norm != "none":
+                g = g / g.flatten(1).norm(dim=1).clamp_min(1e-12).view(-1, 1, 1)
+            d = d + share * g
         return d
 
     def predict(self, x_k: torch.Tensor, k: int, s0_rows: torch.Tensor, repeat: int = 1

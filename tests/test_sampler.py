@@ -480,6 +480,20 @@ def test_guidance_norms(toy: Toy, norm: str) -> None:
     torch.testing.assert_close(smp.predict(x_k, 4, s0)[0], expected)
 
 
+@pytest.mark.parametrize("mode", ["x0", "universal"])
+def test_a_recorded_reward_gradient_plans_what_autograd_plans(toy: Toy, mode: str) -> None:
+    """trace_reward_gradient=True replays a recorded graph of the guidance gradient: same plans (1e-5)."""
+    s0 = s0_batch(toy, 2)
+    plans = []
+    for trace in (False, True):
+        smp = make(toy, n_candidates=8, guidance_mode=mode, trace_reward_gradient=trace)
+        smp.prepare_guidance(num_envs=2)
+        assert smp.reward_gradient.trace == trace and smp.reward_gradient.failure is None
+        plans.append(smp.plan(s0, generator=gen(5)))
+    torch.testing.assert_close(plans[1].candidates, plans[0].candidates, rtol=1e-5, atol=1e-5)
+    assert len(smp.reward_gradient._graphs) == 1  # recorded once, by prepare_guidance, for B = 16
+
+
 def test_universal_direction_is_the_reward_gradient_pulled_back_through_the_denoiser(toy: Toy) -> None:
     c = torch.randn(H, 6, generator=gen(44))
 

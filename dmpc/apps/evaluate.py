@@ -538,13 +538,14 @@ def check_env(task: Task) -> None:
         raise DmpcError(f"env: {exc}") from None
 
 
-def prepare_planner(task: Task) -> Planner:
+def prepare_planner(task: Task, *, record: bool = True) -> Planner:
     """Everything ``dmpc run`` checks before it steps physics: the env config, the device, the checkpoint
-    (found, loads, its layout is the robot's), the planner settings against it, and the batch size."""
+    (found, loads, its layout is the robot's), the planner settings against it, and the batch size.
+    ``record``: see :func:`~dmpc.apps.planner.build_planner`."""
     check_env(task)
     if task.spec.planner.kind == "diffusion_policy":
         return build_policy_planner(task)
-    return build_planner(task, load_task_checkpoint(task, task.spec.planner.device))
+    return build_planner(task, load_task_checkpoint(task, task.spec.planner.device), record=record)
 
 
 def run_one(task: Task, out: Path, overrides: list[str] | None = None, *,

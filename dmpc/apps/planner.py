@@ -18,7 +18,7 @@ import torch
 from dmpc import robots
 from dmpc.assets import ASSETS
 from dmpc.device import resolve_device
-from dmpc.diffusion.compiled import CompiledDenoiser, compiled_denoiser
+from dmpc.diffusion.compiled import CompiledDenoiser, compiled_denoiser, resolve_mode
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.schedulers import DDIMScheduler, Scheduler
 from dmpc.errors import DmpcError
@@ -181,8 +181,13 @@ def build_policy_planner(task: Task) -> Planner:
                    dt=loaded.dt, device=dev, plans_states=False)
 
 
-def build_planner(task: Task, loaded: LoadedCheckpoint) -> Planner:
-    """Bind the task's rewards and constraints to the checkpoint's layout and make the sampler."""
+def build_planner(task: Task, loaded: LoadedCheckpoint, *, record: bool = True) -> Planner:
+    """Bind the task's rewards and constraints to the checkpoint's layout and make the sampler.
+
+    With ``planner.compile`` other than ``eager`` the denoiser is traced (or compiled) and, when
+    ``record``, the reward gradient guidance follows is recorded (:mod:`dmpc.rewards.gradient`), both
+    now rather than in the first plans. ``record=False`` (``dmpc validate``: one plan) keeps autograd.
+    """
     p = task.spec.planner
     if p.horizon != loaded.horizon:
         raise DmpcError(f"planner.horizon: the checkpoint was trained with H = {loaded.horizon}, the task says "
@@ -204,7 +209,8 @@ def build_planner(task: Task, loaded: LoadedCheckpoint) -> Planner:
         loaded.dt, n_candidates=p.n_candidates, guidance_scale=p.guidance_scale, guidance=p.guidance,
         projection=p.projection, warm_tail=p.warm_tail, guidance_mode=p.guidance_mode,
         guidance_norm=p.guidance_norm, guidance_schedule=p.guidance_schedule, guidance_substeps=p.guidance_substeps,
-        guidance_last_step=p.guidance_last_step)
+        guidance_last_step=p.guidance_last_step, trace_reward_gradient=record and resolve_mode(p.compile) != "eager")
+    sampler.prepare_guidance(task.spec.run.num_envs)
     return Planner(sampler=sampler, objective=objective, layout=loaded.layout, horizon=loaded.horizon,
                    dt=loaded.dt, device=device)
 

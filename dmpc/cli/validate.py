@@ -36,7 +36,7 @@ def _validate(args: argparse.Namespace) -> int:
         from dmpc.apps.evaluate import prepare_planner
         from dmpc.apps.planner import checkpoint_path, dry_run
 
-        planner = prepare_planner(task)
+        planner = prepare_planner(task, record=False)  # one plan: autograd, no recording to pay for
         if task.spec.planner.kind == "diffusion_policy":
             detail = f", diffusion policy {task.spec.planner.policy_checkpoint} loaded"
         else:

@@ -1,0 +1,173 @@
+"""The gradients guidance follows: each guidance part of a reward, differentiated by the trajectory.
+
+    grad = RewardGradient(layout, dt, trace=True)
+    for share, g in grad(reward, tau):   # tau (B, L, D) physical, no grad needed
+        ...                              # g (B, L, D): d part / d tau, share = |w_i| / sum_j |w_j|
+
+A *part* is what the sampler normalizes on its own (``guidance_norm``): with ``per_term`` and a
+reward that reports ``terms`` and ``weights``, every weighted term w_i R_i with w_i != 0 that depends
+on the trajectory; otherwise the total. ``share`` is |w_i| / sum_j |w_j| over the terms with w_j != 0
+(1 for the total); a part whose value does not reach the trajectory is left out.
+
+Two paths, the same numbers:
+
+    autograd  one reward evaluation and one ``torch.autograd.grad`` per part, every call
+    trace     the reward's forward and backward recorded once (``make_fx`` of ``torch.func.vjp``,
+              then ``torch.jit.trace``) and replayed: no Python and no autograd engine between the
+              ~60 operators. On the Go2 walk reward at B = 16 on one CPU thread 0.08-0.11 ms against
+              0.27-0.29 ms, for six gradients per warm plan (``python benchmarks/bench_reward_gradient.py``)
+
+A graph is recorded per (reward, batch size, dtype, device, weights): a weight schedule records one per
+distinct set of weights. Its first ``CHECKED_CALLS`` calls also run autograd and must agree within
+``TOLERANCE`` (relative to 1 + max |autograd|); autograd's answer is returned until then. When a
+reward cannot be recorded (a Python branch on a tensor's value, ``.item()``, an operator whose
+arguments TorchScript cannot hold: the convolution backward of the shipped neural reward models) or a
+check fails, one line on stderr says why and this object stays on autograd.
+The recorded graph has no NaN check of its own: a non-finite gradient still fails the plan (the
+sampler checks every direction), and the ranking's evaluation names the term.
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from dmpc.errors import DmpcError
+from dmpc.layout import Layout, Trajectory
+
+TOLERANCE = 1e-5
+CHECKED_CALLS = 2
+Parts = list[tuple[float, torch.Tensor]]
+Key = tuple[Any, ...]
+RewardFn = Callable[[Trajectory], Any]
+Entry = tuple[list[str | None], list[float], Callable[..., torch.Tensor]]  # part names, shares, graph
+
+
+class RewardGradient:
+    """d part / d tau for every guidance part of ``reward`` (see the module docstring)."""
+
+    def __init__(self, layout: Layout, dt: float, *, trace: bool = False) -> None:
+        self.layout = layout
+        self.dt = float(dt)
+        self.trace = bool(trace)
+        self.failure: str | None = None
+        self._graphs: dict[Key, Entry] = {}
+        self._checks_left: dict[Key, int] = {}
+
+    # -- the parts --------------------------------------------------------------------------------
+    @staticmethod
+    def _weights(out: Any, per_term: bool) -> dict[str, float] | None:
+        weights = getattr(out, "weights", None)
+        if per_term and isinstance(weights, dict) and getattr(out, "terms", None):
+            return {n: float(w) for n, w in weights.items() if w != 0.0 and n in out.terms}
+        return None
+
+    def _values(self, reward: RewardFn, tau: torch.Tensor, per_term: bool, names: list[str | None] | None = None
+                ) -> tuple[list[str | None], list[float], list[torch.Tensor]]:
+        """(names, shares, values (B,)) of the parts at ``tau``; the names fixed when given."""
+        out = reward(Trajectory(tau, self.layout, self.dt, None))
+        weights = self._weights(out, per_term)
+        if weights is None:
+            return [None], [1.0], [out.total]
+        total = sum(abs(w) for w in weights.values())
+        names = list(weights) if names is None else names
+        return names, [abs(weights[n]) / total for n in names], [weights[n] * out.terms[n] for n in names]  # type: ignore[index]
+
+    def autograd(self, reward: RewardFn, tau: torch.Tensor, per_term: bool = True) -> Parts:
+        """The parts' gradients by autograd (the reference path)."""
+        with torch.enable_grad():
+            leaf = tau.detach().requires_grad_(True)
+            _, shares, values = self._values(reward, leaf, per_term)
+            live = [(s, v) for s, v in zip(shares, values, strict=True) if v.requires_grad]
+            if not live:
+                raise DmpcError("guidance is on but the reward does not depend differentiably on the trajectory")
+            parts: Parts = []
+            for i, (s, v) in enumerate(live):
+                (g,) = torch.autograd.grad(v.sum(), leaf, retain_graph=i + 1 < len(live), allow_unused=True)
+                if g is not None:
+                    parts.append((s, g))
+        return parts
+
+    # -- the recorded path ------------------------------------------------------------------------
+    @staticmethod
+    def _key(reward: RewardFn, tau: torch.Tensor, per_term: bool) -> Key:
+        weights = getattr(reward, "weights", None)
+        w = tuple(sorted(weights.items())) if isinstance(weights, dict) else None
+        return (id(reward), tuple(tau.shape), tau.dtype, tau.device, per_term, w)
+
+    def __call__(self, reward: RewardFn, tau: torch.Tensor, per_term: bool = True) -> Parts:
+        """[(share, d part / d tau (B, L, D))] at ``tau`` (B, L, D) physical; ``per_term``: one part per term."""
+        if not self.trace:
+            return self.autograd(reward, tau, per_term)
+        key = self._key(reward, tau, per_term)
+        entry = self._graphs.get(key)
+        if entry is not None and self._checks_left[key] == 0:
+            _, shares, graph = entry
+            return list(zip(shares, graph(tau.detach()).unbind(0), strict=True))
+        ref = self.autograd(reward, tau, per_term)
+        try:
+            if entry is None:
+                entry = self._record(reward, tau, per_term)
+                self._graphs[key], self._checks_left[key] = entry, CHECKED_CALLS
+            self._check(entry, tau, ref)
+        except Exception as exc:  # noqa: BLE001 - any failure to record or to agree means autograd, with a notice
+            lines = str(exc).strip().splitlines()
+            first = lines[0].replace(" File a bug report.", "") if lines else ""  # torch.jit's wording for its limits
+            self.fall_back(f"{type(exc).__name__}: {first}")
+            return ref
+        self._checks_left[key] -= 1
+        return ref
+
+    def _record(self, reward: RewardFn, tau: torch.Tensor, per_term: bool) -> Entry:
+        from torch.fx.experimental.proxy_tensor import make_fx
+
+        with torch.enable_grad():
+            names, shares, values = self._values(reward, tau.detach().requires_grad_(True), per_term)
+        keep = [i for i, v in enumerate(values) if v.requires_grad]
+        names, shares = [names[i] for i in keep], [shares[i] for i in keep]
+        if not names:
+            raise DmpcError("the reward does not depend differentiably on the trajectory")
+
+        def sums(t: torch.Tensor) -> torch.Tensor:
+            return torch.stack([v.sum() for v in self._values(reward, t, per_term, names)[2]])
+
+        def grads(t: torch.Tensor) -> torch.Tensor:  # (P, B, L, D)
+            out, pull = torch.func.vjp(sums, t)
+            eye = torch.eye(out.shape[0], dtype=out.dtype, device=out.device)
+            return torch.stack([pull(eye[i])[0] for i in range(out.shape[0])])
+
+        check = getattr(reward, "check_finite", None)
+        try:
+            if check is not None:
+                reward.check_finite = False  # type: ignore[attr-defined]  # a host sync, not recordable
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                graph_module = make_fx(grads, tracing_mode="fake", _allow_non_fake_inputs=True)(tau.detach())
+                graph = torch.jit.trace(graph_module, (tau.detach(),), check_trace=False)
+        finally:
+            if check is not None:
+                reward.check_finite = check  # type: ignore[attr-defined]
+        return names, shares, graph
+
+    @staticmethod
+    def _check(entry: Entry, tau: torch.Tensor, ref: Parts) -> None:
+        _, shares, graph = entry
+        out = graph(tau.detach())
+        if out.shape[0] != len(ref) or [s for s, _ in ref] != shares:
+            raise DmpcError(f"recorded {out.shape[0]} part(s), autograd gives {len(ref)}")
+        for g, (_, r) in zip(out.unbind(0), ref, strict=True):
+            err = float((g - r).abs().max()) if r.numel() else 0.0
+            if not err <= TOLERANCE * (1.0 + float(r.abs().max())):  # also catches NaN
+                raise DmpcError(f"recorded gradient differs from autograd by {err:.1e}")
+
+    def fall_back(self, reason: str) -> None:
+        """Use autograd from now on, with a one-line notice on stderr."""
+        print(f"dmpc: could not record the reward gradient, using autograd: {reason}", file=sys.stderr, flush=True)
+        self.failure = reason
+        self.trace = False
+        self._graphs.clear()
+        self._checks_left.clear()
