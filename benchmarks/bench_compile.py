@@ -52,9 +52,9 @@ def main(argv: list[str] | None = None) -> int:
         inductor_config.freezing = True
     model = load_checkpoint(args.checkpoint, device).wrapper.model.eval()
     model.requires_grad_(False)
-    H, D = model.horizon, model.dim
+    L, D = model.length, model.dim
     paths: dict[str, torch.nn.Module] = {"eager": model}
-    print(f"{args.checkpoint}: (B, {H}, {D}), torch {torch.__version__}, {args.threads} thread(s), {device}"
+    print(f"{args.checkpoint}: (B, {L}, {D}), torch {torch.__version__}, {args.threads} thread(s), {device}"
           f"{', inductor freezing' if args.freezing else ''}")
     for mode in args.modes:
         fast = compiled_denoiser(model, mode)
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'B':>5} {'path':<9}{'ms':>9}{'/ eager':>9}{'err':>10}")
     for batch in args.batches:
         g = torch.Generator(device=device).manual_seed(batch)
-        x = torch.randn((batch, H, D), generator=g, device=device)
+        x = torch.randn((batch, L, D), generator=g, device=device)
         k = torch.randint(1, 11, (batch,), generator=g, device=device)
         times: dict[str, list[float]] = {name: [] for name in paths}
         with torch.no_grad():

@@ -38,7 +38,7 @@ def measure(name: str, batch: int, calls: int) -> dict[str, object]:
     s = planner.sampler
     per_term = s.guidance_norm == "term"
     gen = torch.Generator().manual_seed(0)
-    shape = (batch, s.horizon, s.layout.dim)
+    shape = (batch, s.length, s.layout.dim)
     taus = [s.wrapper.unnormalize(torch.randn(shape, generator=gen)) for _ in range(8)]
     auto, rec = RewardGradient(s.layout, s.dt), RewardGradient(s.layout, s.dt, trace=True)
     notice = io.StringIO()

@@ -207,8 +207,9 @@ class DiffusionSampler:
 
     # -- helpers --------------------------------------------------------------------------------
     @property
-    def horizon(self) -> int:
-        return self.wrapper.horizon
+    def length(self) -> int:
+        """L: the rows of every planned trajectory (the current step plus the planner horizon H)."""
+        return self.wrapper.length
 
     def _impose_s0(self, tau: torch.Tensor, s0_rep: torch.Tensor) -> torch.Tensor:
         """(B, H, D) with tau[:, 0, state columns] := s0 (in place; returns tau)."""
@@ -257,7 +258,7 @@ class DiffusionSampler:
                 and self.guidance_mode != "paper"):
             return
         gen = torch.Generator(device=self.wrapper.device).manual_seed(0)
-        shape = (self.n_candidates * num_envs, self.horizon, self.layout.dim)
+        shape = (self.n_candidates * num_envs, self.length, self.layout.dim)
         for _ in range(CHECKED_CALLS + 1):
             x = torch.randn(shape, generator=gen, device=self.wrapper.device, dtype=self.wrapper.dtype)
             try:
@@ -268,7 +269,7 @@ class DiffusionSampler:
     def _check_gradients(self) -> None:
         """Refuse (guidance on) or warn about (guidance off) reward terms that have no gradient."""
         gen = torch.Generator(device=self.wrapper.device).manual_seed(0)
-        x = torch.randn((self.n_candidates, self.horizon, self.layout.dim), generator=gen, device=self.wrapper.device,
+        x = torch.randn((self.n_candidates, self.length, self.layout.dim), generator=gen, device=self.wrapper.device,
                         dtype=self.wrapper.dtype)
         try:
             problems = gradient_problems(self.reward, Trajectory(self.wrapper.unnormalize(x), self.layout, self.dt))
@@ -364,7 +365,7 @@ class DiffusionSampler:
         Used to fill the rows of a warm start that the shifted plan does not cover.
         """
         wrapper, N = self.wrapper, self.n_candidates
-        E, H, D = s0.shape[0], self.horizon, self.layout.dim
+        E, H, D = s0.shape[0], self.length, self.layout.dim
         noise = torch.randn((E, H, D), generator=generator, device=s0.device, dtype=wrapper.dtype)
         x = wrapper.normalize(self._impose_s0(wrapper.unnormalize(noise), s0.to(wrapper.dtype)))
         k = self.scheduler.timesteps_from(0)[0]
@@ -385,12 +386,12 @@ class DiffusionSampler:
         if warm_start is None:
             if skip_steps != 0:
                 raise DmpcError(f"skip_steps = {skip_steps} needs a warm_start trajectory")
-        elif warm_start.shape != (s0.shape[0], self.horizon, self.layout.dim):
-            raise DmpcError(f"warm_start must be (E, H, D) = ({s0.shape[0]}, {self.horizon}, {self.layout.dim}), "
+        elif warm_start.shape != (s0.shape[0], self.length, self.layout.dim):
+            raise DmpcError(f"warm_start must be (E, H, D) = ({s0.shape[0]}, {self.length}, {self.layout.dim}), "
                             f"got {tuple(warm_start.shape)}")
         if warm_rows is not None and (isinstance(warm_rows, bool) or not isinstance(warm_rows, int)
-                                      or not 1 <= warm_rows <= self.horizon):
-            raise DmpcError(f"warm_rows must be an integer in 1..{self.horizon}, got {warm_rows!r}")
+                                      or not 1 <= warm_rows <= self.length):
+            raise DmpcError(f"warm_rows must be an integer in 1..{self.length}, got {warm_rows!r}")
 
     # -- Algorithm 1 ----------------------------------------------------------------------------
     @torch.no_grad()
@@ -408,7 +409,7 @@ class DiffusionSampler:
         """
         self._check_inputs(s0, warm_start, skip_steps, generator, warm_rows)
         wrapper, sch, N = self.wrapper, self.scheduler, self.n_candidates
-        E, H, D = s0.shape[0], self.horizon, self.layout.dim
+        E, H, D = s0.shape[0], self.length, self.layout.dim
         B = E * N
         device, dtype = s0.device, wrapper.dtype
         timesteps = sch.timesteps_from(skip_steps)

@@ -21,14 +21,14 @@ MODELS = {"transformer": {"width": 32, "depth": 2, "heads": 4}, "unet": {"channe
           "mlp": {"hidden": 32}}
 
 
-def _model(name: str, horizon: int = 12, dim: int = 6) -> Denoiser:
+def _model(name: str, length: int = 12, dim: int = 6) -> Denoiser:
     torch.manual_seed(0)
-    return build_model(name, horizon, dim, **MODELS[name]).eval()
+    return build_model(name, length, dim, **MODELS[name]).eval()
 
 
-def _inputs(batch: int, horizon: int = 12, dim: int = 6, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+def _inputs(batch: int, length: int = 12, dim: int = 6, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    return torch.randn(batch, horizon, dim, generator=g), torch.randint(1, 11, (batch,), generator=g)
+    return torch.randn(batch, length, dim, generator=g), torch.randint(1, 11, (batch,), generator=g)
 
 
 @pytest.mark.parametrize("name", sorted(MODELS))

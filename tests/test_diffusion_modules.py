@@ -76,7 +76,7 @@ def test_normalizer_bad_input_is_a_user_error() -> None:
 # -- denoiser and wrapper ------------------------------------------------------------------------
 def test_mlp_denoiser_shapes_and_checks() -> None:
     m = MLPDenoiser(5, 3, hidden=32, depth=1)
-    assert isinstance(m, Denoiser) and (m.horizon, m.dim) == (5, 3)
+    assert isinstance(m, Denoiser) and (m.length, m.dim) == (5, 3)
     x = torch.randn(4, 5, 3)
     assert m(x, torch.tensor([1, 2, 3, 10])).shape == (4, 5, 3)
     with pytest.raises(DmpcError, match=r"\(B, 5, 3\)"):
@@ -92,10 +92,14 @@ def test_wrapper_works_in_physical_units() -> None:
     tau = data()[:4]
     k = torch.tensor([1, 4, 7, 10])
     torch.testing.assert_close(w(tau, k), n.unnormalize(m(n.normalize(tau), k)))
-    assert (w.horizon, w.dim) == (5, 3) and torch.equal(w.scale, n.scale)
+    assert (w.length, w.dim) == (5, 3) and torch.equal(w.scale, n.scale)
     assert w.device == torch.device("cpu") and w.dtype == torch.float32
     with pytest.raises(DmpcError, match="columns"):
         DenoiserWrapper(MLPDenoiser(5, 4, hidden=8, depth=0), n)
+    only_horizon = torch.nn.Linear(3, 3)
+    only_horizon.horizon, only_horizon.dim = 5, 3  # the old name for L: refused, not read as L or as H
+    with pytest.raises(DmpcError, match="`length`"):
+        DenoiserWrapper(only_horizon, n)  # type: ignore[arg-type]
 
 
 # -- loss and fit --------------------------------------------------------------------------------

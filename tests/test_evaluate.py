@@ -29,7 +29,7 @@ class DynamicsPlanner:
 
     ``bias`` adds an error to every planned position (the robot then cannot follow the plan)."""
 
-    horizon = 12
+    length = 12  # L = H + 1 rows
 
     def __init__(self, force: tuple[float, float], bias: float = 0.0) -> None:
         self.force = torch.tensor(force, dtype=torch.float64)
@@ -39,7 +39,7 @@ class DynamicsPlanner:
     def plan(self, s0: torch.Tensor, warm_start: Any = None, skip_steps: int = 0, generator: Any = None,
              warm_rows: Any = None) -> _Result:
         E = s0.shape[0]
-        actions = self.force.expand(E, self.horizon, 2)
+        actions = self.force.expand(E, self.length, 2)
         rows = self.system.simulate(s0.to(torch.float64), actions).to(torch.float32)  # (E, 12, 6)
         rows[:, 1:, 0:2] += self.bias
         return _Result(rows, {"home": -rows[:, :, 0:2].pow(2).sum(-1).mean(-1)})

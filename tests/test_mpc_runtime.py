@@ -44,7 +44,7 @@ class FakeSampler:
 
     def __init__(self, horizon: int, *, nan: set[int] | None = None, raise_nonfinite: set[int] | None = None,
                  raise_error: set[int] | None = None, gated: set[int] | None = None) -> None:
-        self.horizon = horizon + 1  # rows per plan, as DiffusionSampler.horizon reports it
+        self.length = horizon + 1  # L = H + 1 rows per plan, as DiffusionSampler.length reports it
         self.nan = nan or set()
         self.raise_nonfinite = raise_nonfinite or set()
         self.raise_error = raise_error or set()
@@ -70,7 +70,7 @@ class FakeSampler:
                 raise NonFinitePlanError(f"plan {pid} went NaN")
             if pid in self.raise_error:
                 raise DmpcError(f"plan {pid}: boom")
-            E, R = s0.shape[0], self.horizon
+            E, R = s0.shape[0], self.length
             rows = torch.arange(R, dtype=s0.dtype)
             traj = torch.empty(E, R, 4, dtype=s0.dtype)
             traj[:, :, 0] = s0[:, :1] + rows
@@ -205,8 +205,8 @@ def test_warm_start_is_the_previous_plan_shifted_by_the_elapsed_ticks() -> None:
 def ctrl_plan(sampler: FakeSampler, pid: int) -> torch.Tensor:
     """Recompute plan ``pid`` of the fake sampler (it is a pure function of s0 and the id)."""
     c = sampler.calls[pid]
-    rows = torch.arange(sampler.horizon, dtype=c.s0.dtype)
-    traj = torch.empty(c.s0.shape[0], sampler.horizon, 4)
+    rows = torch.arange(sampler.length, dtype=c.s0.dtype)
+    traj = torch.empty(c.s0.shape[0], sampler.length, 4)
     traj[:, :, 0] = c.s0[:, :1] + rows
     traj[:, :, 1] = c.s0[:, 1:2]
     traj[:, :, 2] = 100 * pid + rows

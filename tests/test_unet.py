@@ -6,10 +6,11 @@ import json
 
 import pytest
 import torch
+from torch import nn
 
-from dmpc.diffusion import DenoiserWrapper, Normalizer
+from dmpc.diffusion import Denoiser, DenoiserWrapper, Normalizer
 from dmpc.errors import DmpcError
-from dmpc.models import build_model, model_names, num_parameters
+from dmpc.models import MODELS, build_model, model_arguments, model_names, num_parameters
 from dmpc.models.unet import TemporalUNet
 
 TINY = {"channels": 8, "channel_mults": (1, 2), "groups": 4, "emb_dim": 8}
@@ -39,13 +40,13 @@ def test_transformer_shapes() -> None:
     assert out.shape == (4, 12, 60)
 
 
-@pytest.mark.parametrize("horizon", [5, 12, 15, 16, 20])
+@pytest.mark.parametrize("length", [5, 12, 15, 16, 20])
 @pytest.mark.parametrize("train", [False, True])
-def test_transformer_padded_attention_matches_the_torch_modules(horizon: int, train: bool) -> None:
+def test_transformer_padded_attention_matches_the_torch_modules(length: int, train: bool) -> None:
     """The padded, masked forward equals nn.TransformerEncoder's own, values and gradients."""
     torch.manual_seed(0)
-    model = build_model("transformer", horizon, 6, width=32, depth=2, heads=4).train(train)
-    x = torch.randn(3, horizon, 6, requires_grad=True)
+    model = build_model("transformer", length, 6, width=32, depth=2, heads=4).train(train)
+    x = torch.randn(3, length, 6, requires_grad=True)
     k = torch.tensor([1, 4, 9])
     fast = model(x, k)
     (g_fast,) = torch.autograd.grad(fast.square().sum(), x)
@@ -107,6 +108,46 @@ def test_build_spec_rebuilds_the_same_network() -> None:
     twin.load_state_dict(model.state_dict())
     x, k = torch.randn(2, 12, 6), torch.tensor([3, 9])
     assert torch.equal(model(x, k), twin(x, k))
+
+
+class _OldNames(Denoiser):
+    """A user's model written against the old names: first parameter ``horizon``, and it keeps ``self.horizon``."""
+
+    def __init__(self, horizon: int, dim: int, width: int = 4) -> None:
+        super().__init__(horizon, dim)
+        self.horizon = horizon  # its own attribute now: dmpc reads ``length``
+        self.lin = nn.Linear(dim, dim)
+
+    def forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        self.check_input(x_k, k)
+        assert x_k.shape[1] == self.horizon == self.length
+        return self.lin(x_k)
+
+
+class _OtherNames(nn.Module):
+    """A plugin that is no Denoiser subclass and names its shape parameters its own way."""
+
+    def __init__(self, rows: int, width: int, hidden: int = 3) -> None:
+        super().__init__()
+        self.length, self.dim = rows, width
+        self.lin = nn.Linear(width, width)
+
+    def forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return self.lin(x_k)
+
+
+@pytest.mark.parametrize("cls,kwargs", [(_OldNames, {"width": 4}), (_OtherNames, {"hidden": 3})])
+def test_plugin_models_get_length_and_dim_by_position(monkeypatch: pytest.MonkeyPatch, cls: type,
+                                                      kwargs: dict[str, int]) -> None:
+    """build_model passes L and D positionally, so a model's own names for them are not arguments."""
+    monkeypatch.setitem(MODELS, "plugin", cls)
+    assert model_arguments("plugin") == kwargs
+    model = build_model("plugin", 7, 3)
+    assert model.length == 7 and model.build_spec["kwargs"] == kwargs
+    with pytest.raises(DmpcError, match="no argument.*horizon"):
+        build_model("plugin", 7, 3, horizon=7)
+    wrapper = DenoiserWrapper(model, Normalizer(torch.zeros(3), torch.ones(3)))
+    assert wrapper.length == 7 and wrapper(torch.randn(2, 7, 3), torch.tensor([1, 2])).shape == (2, 7, 3)
 
 
 def test_factory_errors() -> None:

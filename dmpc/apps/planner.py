@@ -109,7 +109,7 @@ def activation_bytes(wrapper: Any) -> int:
     handles = [m.register_forward_hook(hook) for m in wrapper.model.modules()]
     try:
         with torch.no_grad():
-            x = torch.zeros((1, wrapper.horizon, wrapper.dim), device=wrapper.device, dtype=wrapper.dtype)
+            x = torch.zeros((1, wrapper.length, wrapper.dim), device=wrapper.device, dtype=wrapper.dtype)
             wrapper.model(x, torch.ones(1, dtype=torch.long, device=wrapper.device))
     finally:
         for h in handles:

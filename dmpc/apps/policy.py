@@ -239,13 +239,13 @@ class PolicySampler:
         k = train.num_train_steps if steps is None else int(steps)
         self.scheduler: Scheduler = train if k == train.num_train_steps else DDIMScheduler(
             train.num_train_steps, k, beta_schedule=train.beta_schedule)
-        self.horizon = loaded.horizon + 1  # rows, as the controller checks (H + 1)
+        self.length = loaded.horizon + 1  # L = H + 1 rows, as the controller checks
 
     @torch.no_grad()
     def plan(self, s0: torch.Tensor, warm_start: torch.Tensor | None = None, skip_steps: int = 0,
              generator: torch.Generator | None = None, warm_rows: int | None = None) -> _Plan:
         w = self.wrapper
-        E, L = s0.shape[0], self.horizon
+        E, L = s0.shape[0], self.length
         obs = s0[:, self.obs_cols].to(w.dtype)
         obs_phys = torch.cat([obs, torch.zeros(E, len(self.action_cols), dtype=w.dtype, device=s0.device)], -1)
         obs_norm = w.normalize(obs_phys[:, None, :].expand(-1, L, -1))[:, :, :self.n_obs]

@@ -65,7 +65,7 @@ class CompiledDenoiser(Denoiser):
     """
 
     def __init__(self, model: Denoiser, mode: str) -> None:
-        super().__init__(model.horizon, model.dim)
+        super().__init__(model.length, model.dim)
         resolved = resolve_mode(mode)
         if resolved == "eager":
             raise DmpcError("CompiledDenoiser needs mode 'trace' or 'compile' (use the module itself for eager)")
@@ -77,7 +77,7 @@ class CompiledDenoiser(Denoiser):
         self._compiled: Forward | None = None
 
     def forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """(B, H, D), (B,) -> (B, H, D) x0 prediction; the compiled graph when it applies, else eager.
+        """(B, L, D), (B,) -> (B, L, D) x0 prediction; the compiled graph when it applies, else eager.
 
         On the CPU a batch larger than ``CPU_CHUNK`` rows runs in chunks of that many rows (their
         activations stay in cache; the rows are independent, so the output is the same).
@@ -160,7 +160,7 @@ class CompiledDenoiser(Denoiser):
                 for i in range(CHECKED_CALLS):
                     if self.mode == "eager":
                         return
-                    x = torch.randn((batch, self.horizon, self.dim), generator=g, device=device, dtype=dtype)
+                    x = torch.randn((batch, self.length, self.dim), generator=g, device=device, dtype=dtype)
                     self(x, torch.full((batch,), i + 1, dtype=torch.long, device=device))
 
     def fall_back(self, reason: str) -> None:

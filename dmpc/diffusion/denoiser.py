@@ -3,9 +3,10 @@
 A denoiser is an ``nn.Module`` that predicts the clean trajectory from a noisy one, entirely in
 normalized space; it never sees an environment, a reward or a scheduler:
 
-    forward(x_k: (B, H, D) normalized, k: (B,) long in 1..K) -> x0_pred: (B, H, D) normalized
+    forward(x_k: (B, L, D) normalized, k: (B,) long in 1..K) -> x0_pred: (B, L, D) normalized
 
-Every denoiser exposes ``horizon`` (H) and ``dim`` (D). :class:`DenoiserWrapper` pairs one with
+with L = H + 1 the rows of a trajectory (the current step plus the planner horizon H) and D the
+per-step width. Every denoiser exposes ``length`` (L) and ``dim`` (D). :class:`DenoiserWrapper` pairs one with
 its :class:`~dmpc.diffusion.normalizer.Normalizer` so that callers work in physical units.
 """
 
@@ -21,22 +22,22 @@ from dmpc.errors import DmpcError
 
 
 class Denoiser(nn.Module):
-    """Base class of x0-predicting denoisers; subclasses set ``horizon``/``dim`` and implement forward."""
+    """Base class of x0-predicting denoisers; subclasses set ``length``/``dim`` and implement forward."""
 
-    horizon: int
+    length: int
     dim: int
 
-    def __init__(self, horizon: int, dim: int) -> None:
+    def __init__(self, length: int, dim: int) -> None:
         super().__init__()
-        if horizon < 1 or dim < 1:
-            raise DmpcError(f"denoiser horizon and dim must be positive, got {horizon} and {dim}")
-        self.horizon = int(horizon)
+        if length < 1 or dim < 1:
+            raise DmpcError(f"denoiser length and dim must be positive, got {length} and {dim}")
+        self.length = int(length)
         self.dim = int(dim)
 
     def check_input(self, x_k: torch.Tensor, k: torch.Tensor) -> None:
-        """Raise DmpcError unless x_k is (B, H, D) and k is (B,)."""
-        if x_k.ndim != 3 or x_k.shape[1:] != (self.horizon, self.dim):
-            raise DmpcError(f"denoiser expects (B, {self.horizon}, {self.dim}), got {tuple(x_k.shape)}")
+        """Raise DmpcError unless x_k is (B, L, D) and k is (B,)."""
+        if x_k.ndim != 3 or x_k.shape[1:] != (self.length, self.dim):
+            raise DmpcError(f"denoiser expects (B, {self.length}, {self.dim}), got {tuple(x_k.shape)}")
         if k.ndim != 1 or k.shape[0] != x_k.shape[0]:
             raise DmpcError(f"denoiser expects k of shape ({x_k.shape[0]},), got {tuple(k.shape)}")
 
@@ -77,16 +78,16 @@ class _ResBlock(nn.Module):
 
 
 class MLPDenoiser(Denoiser):
-    """Flatten (H, D) -> residual MLP conditioned on a sinusoidal step embedding -> (H, D).
+    """Flatten (L, D) -> residual MLP conditioned on a sinusoidal step embedding -> (L, D).
 
     For toys and tests; the temporal U-Net for real robots implements the same interface.
     """
 
-    def __init__(self, horizon: int, dim: int, hidden: int = 256, depth: int = 3, emb_dim: int = 64) -> None:
-        super().__init__(horizon, dim)
+    def __init__(self, length: int, dim: int, hidden: int = 256, depth: int = 3, emb_dim: int = 64) -> None:
+        super().__init__(length, dim)
         if hidden < 1 or depth < 0:
             raise DmpcError(f"MLPDenoiser needs hidden >= 1 and depth >= 0, got {hidden} and {depth}")
-        flat = horizon * dim
+        flat = length * dim
         self.step_embed = nn.Sequential(SinusoidalEmbedding(emb_dim), nn.Linear(emb_dim, hidden), nn.SiLU(),
                                         nn.Linear(hidden, hidden))
         self.inp = nn.Linear(flat, hidden)
@@ -94,7 +95,7 @@ class MLPDenoiser(Denoiser):
         self.out = nn.Sequential(nn.LayerNorm(hidden), nn.SiLU(), nn.Linear(hidden, flat))
 
     def forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """(B, H, D), (B,) -> (B, H, D) x0 prediction."""
+        """(B, L, D), (B,) -> (B, L, D) x0 prediction."""
         self.check_input(x_k, k)
         e = self.step_embed(k)
         h = self.inp(x_k.reshape(x_k.shape[0], -1)) + e
@@ -113,16 +114,17 @@ class DenoiserWrapper(nn.Module):
 
     def __init__(self, model: Denoiser, normalizer: Normalizer) -> None:
         super().__init__()
-        if not hasattr(model, "horizon") or not hasattr(model, "dim"):
-            raise DmpcError("the denoiser must expose `horizon` and `dim` attributes")
+        if not hasattr(model, "length") or not hasattr(model, "dim"):
+            raise DmpcError("the denoiser must expose `length` (L, the rows of a trajectory) and `dim` attributes")
         if normalizer.dim != model.dim:
             raise DmpcError(f"normalizer has {normalizer.dim} columns but the denoiser expects {model.dim}")
         self.model = model
         self.normalizer = normalizer
 
     @property
-    def horizon(self) -> int:
-        return int(self.model.horizon)
+    def length(self) -> int:
+        """L: the rows of a trajectory the model reads (the planner's H plus the current step)."""
+        return int(self.model.length)
 
     @property
     def dim(self) -> int:
@@ -148,5 +150,5 @@ class DenoiserWrapper(nn.Module):
         return self.normalizer.unnormalize(x)
 
     def forward(self, tau_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """(B, H, D) noisy trajectory in physical units, (B,) steps -> (B, H, D) x0 prediction, physical."""
+        """(B, L, D) noisy trajectory in physical units, (B,) steps -> (B, L, D) x0 prediction, physical."""
         return self.unnormalize(self.model(self.normalize(tau_k), k))

@@ -44,8 +44,8 @@ def x0_loss(
     them from ``generator`` (which draws k first, then the noise). A data-parallel rank passes its
     rows of the draws made for the whole minibatch (:mod:`dmpc.apps.distributed`).
     """
-    if tau_phys.ndim != 3 or tau_phys.shape[1:] != (wrapper.horizon, wrapper.dim):
-        raise DmpcError(f"training batch must be (B, {wrapper.horizon}, {wrapper.dim}), got {tuple(tau_phys.shape)}")
+    if tau_phys.ndim != 3 or tau_phys.shape[1:] != (wrapper.length, wrapper.dim):
+        raise DmpcError(f"training batch must be (B, {wrapper.length}, {wrapper.dim}), got {tuple(tau_phys.shape)}")
     B = tau_phys.shape[0]
     device = tau_phys.device
     x0 = wrapper.normalize(tau_phys)

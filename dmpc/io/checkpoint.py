@@ -150,8 +150,8 @@ def save_checkpoint(
                         "so the checkpoint could not say how to rebuild it")
     if wrapper.dim != meta.layout.dim:
         raise DmpcError(f"save_checkpoint: the model has width {wrapper.dim} but the layout has {meta.layout.dim}")
-    if wrapper.horizon != meta.horizon + 1:
-        raise DmpcError(f"save_checkpoint: the model sees {wrapper.horizon} steps but horizon H={meta.horizon} "
+    if wrapper.length != meta.horizon + 1:
+        raise DmpcError(f"save_checkpoint: the model sees {wrapper.length} steps but horizon H={meta.horizon} "
                         f"needs H + 1 = {meta.horizon + 1}")
     if ema is None and not include_raw:
         raise DmpcError("save_checkpoint: include_raw=False needs EMA weights")

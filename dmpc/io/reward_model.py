@@ -121,8 +121,8 @@ def save_reward_model(path: str | Path, model: RewardModel, layout: Layout,
     """
     p = Path(path)
     paths = checkpoint_paths(p / FILE_STEM if (p.is_dir() or not p.suffix) else p)
-    if model.horizon != horizon + 1 or model.dim != layout.dim:
-        raise DmpcError(f"save_reward_model: the net reads {model.horizon} x {model.dim}, the layout and horizon "
+    if model.length != horizon + 1 or model.dim != layout.dim:
+        raise DmpcError(f"save_reward_model: the net reads {model.length} x {model.dim}, the layout and horizon "
                         f"say {horizon + 1} x {layout.dim}")
     tensors = state_tensors(model.net, "model")
     tensors.update({f"normalizer.{k}": v for k, v in model.normalizer.to_tensors().items()})

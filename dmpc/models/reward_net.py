@@ -43,26 +43,26 @@ class RewardNet(nn.Module):
     the head knows where in the window each feature is.
     """
 
-    def __init__(self, horizon: int, dim: int, channels: int = 48, depth: int = 2, kernel_size: int = 5,
+    def __init__(self, length: int, dim: int, channels: int = 48, depth: int = 2, kernel_size: int = 5,
                  emb_dim: int = 32) -> None:
         super().__init__()
-        if horizon < 1 or dim < 1:
-            raise DmpcError(f"reward net needs a positive length and width, got {horizon} and {dim}")
-        self.horizon, self.dim = int(horizon), int(dim)
+        if length < 1 or dim < 1:
+            raise DmpcError(f"reward net needs a positive length and width, got {length} and {dim}")
+        self.length, self.dim = int(length), int(dim)
         groups = math.gcd(channels, 8)
         self.step_embed = nn.Sequential(SinusoidalEmbedding(emb_dim), nn.Linear(emb_dim, channels), nn.Mish(),
                                         nn.Linear(channels, channels))
         self.inp = nn.Conv1d(dim, channels, kernel_size, padding=kernel_size // 2)
         self.blocks = nn.ModuleList(_FiLMBlock(channels, kernel_size, groups) for _ in range(depth))
-        self.head = nn.Sequential(nn.Mish(), nn.Flatten(), nn.Linear(channels * horizon, channels), nn.Mish(),
+        self.head = nn.Sequential(nn.Mish(), nn.Flatten(), nn.Linear(channels * length, channels), nn.Mish(),
                                   nn.Linear(channels, 1))
-        self.build_spec = {"name": "reward_conv", "horizon": self.horizon, "dim": self.dim,
+        self.build_spec = {"name": "reward_conv", "horizon": self.length, "dim": self.dim,
                            "kwargs": {"channels": channels, "depth": depth, "kernel_size": kernel_size,
                                       "emb_dim": emb_dim}}
 
     def forward(self, x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        if x.ndim != 3 or x.shape[1:] != (self.horizon, self.dim):
-            raise DmpcError(f"reward model expects (B, {self.horizon}, {self.dim}), got {tuple(x.shape)}")
+        if x.ndim != 3 or x.shape[1:] != (self.length, self.dim):
+            raise DmpcError(f"reward model expects (B, {self.length}, {self.dim}), got {tuple(x.shape)}")
         e = self.step_embed(k)
         h = self.inp(x.transpose(1, 2))
         for block in self.blocks:
@@ -93,8 +93,9 @@ class RewardModel(nn.Module):
         self.cond_idx = cond_idx
 
     @property
-    def horizon(self) -> int:
-        return self.net.horizon
+    def length(self) -> int:
+        """L: the rows of a trajectory the net reads (H + 1)."""
+        return self.net.length
 
     @property
     def dim(self) -> int:

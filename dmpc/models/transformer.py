@@ -32,11 +32,11 @@ from dmpc.errors import DmpcError
 
 
 class TrajectoryTransformer(Denoiser):
-    """x0-predicting transformer encoder over (B, horizon, dim) normalized trajectories."""
+    """x0-predicting transformer encoder over (B, length, dim) normalized trajectories (length L = H + 1)."""
 
-    def __init__(self, horizon: int, dim: int, width: int = 128, depth: int = 4, heads: int = 4,
+    def __init__(self, length: int, dim: int, width: int = 128, depth: int = 4, heads: int = 4,
                  ff_mult: int = 2, dropout: float = 0.0) -> None:
-        super().__init__(horizon, dim)
+        super().__init__(length, dim)
         if width < 2 or width % 2 or depth < 1 or heads < 1 or width % heads or ff_mult < 1:
             raise DmpcError(f"transformer: need an even width divisible by heads and depth, ff_mult >= 1; got "
                             f"width={width}, heads={heads}, depth={depth}, ff_mult={ff_mult}")
@@ -47,7 +47,7 @@ class TrajectoryTransformer(Denoiser):
         self.inp = nn.Linear(dim, width)
         # drawn on the CPU even under build_model's meta-device probe: a scalar multiply of a meta tensor runs
         # torch's Python decomposition, whose first use imports torch._dynamo (1-2 s of every CLI start)
-        self.pos = nn.Parameter(torch.randn(1, horizon, width, device="cpu") * 0.02)
+        self.pos = nn.Parameter(torch.randn(1, length, width, device="cpu") * 0.02)
         layer = nn.TransformerEncoderLayer(width, heads, ff_mult * width, dropout, activation="gelu",
                                            batch_first=True, norm_first=True)
         self.encoder = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)

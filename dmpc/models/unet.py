@@ -14,7 +14,7 @@ plus a (1x1-projected) skip; ``e_k`` is an MLP over the sinusoidal embedding of 
 step k, and FiLM maps it to a per-channel scale and shift: ``gamma * h + beta``. One Linear
 produces the (gamma, beta) of every block at once (its gamma biases start at 1).
 
-Short horizons: with the default three levels (two down-samplings, factor 4) a 12-step window is
+Short trajectories: with the default three levels (two down-samplings, factor 4) a 12-step window is
 already a multiple; other lengths are padded at the end (replicate by default) and the output
 is cropped back, so any L >= 1 works.
 """
@@ -66,10 +66,10 @@ class ResidualTemporalBlock(nn.Module):
 
 
 class TemporalUNet(Denoiser):
-    """x0-predicting temporal U-Net over (B, horizon, dim) trajectories in normalized space.
+    """x0-predicting temporal U-Net over (B, length, dim) trajectories in normalized space.
 
     Args:
-        horizon: trajectory length L the model sees (the planner's H plus the current step).
+        length: trajectory length L the model sees (the planner's H plus the current step).
         dim: D, the per-step vector width.
         channels: width of the first level; level i has ``channels * channel_mults[i]``.
         channel_mults: one multiplier per level; ``len - 1`` down-samplings by 2.
@@ -81,7 +81,7 @@ class TemporalUNet(Denoiser):
 
     def __init__(
         self,
-        horizon: int,
+        length: int,
         dim: int,
         channels: int = 32,
         channel_mults: Sequence[int] = (1, 2, 4),
@@ -90,7 +90,7 @@ class TemporalUNet(Denoiser):
         groups: int = 8,
         pad_mode: str = "replicate",
     ) -> None:
-        super().__init__(horizon, dim)
+        super().__init__(length, dim)
         mults = tuple(int(m) for m in channel_mults)
         if channels < 1 or not mults or any(m < 1 for m in mults):
             raise DmpcError(f"unet: channels and channel_mults must be positive, got {channels} and {list(mults)}")
@@ -177,4 +177,4 @@ class TemporalUNet(Denoiser):
             h = block1(h, next(film), next(film))
             h = block2(h, next(film), next(film))
         out = self.final(h)  # (B, D, L_pad)
-        return out[..., : self.horizon].transpose(1, 2).contiguous()
+        return out[..., : self.length].transpose(1, 2).contiguous()

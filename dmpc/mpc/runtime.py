@@ -174,7 +174,8 @@ class MPCController:
         sampler: ``plan(s0 (E, S), warm_start (E, H+1, D) | None, skip_steps, generator)`` returning an
             object with ``.trajectory`` (E, H+1, D); normally a :class:`dmpc.sampler.DiffusionSampler`.
         layout: the per-step layout of the planned trajectories (state columns, action columns).
-        horizon: H, planned steps after the current one (the sampler's trajectories have H+1 rows).
+        horizon: H, planned steps after the current one (the sampler's trajectories have L = H+1 rows,
+            checked against its ``length`` where it has one).
         replan_margin: D, 0 <= D <= H / 2.
         cache_skip: m, the denoising steps a warm start skips (0: every plan is cold).
         cache_refresh: plan cold when the command changes.
@@ -219,9 +220,9 @@ class MPCController:
         if isinstance(command_tol, bool) or not isinstance(command_tol, int | float) or not (
                 math.isfinite(command_tol) and command_tol >= 0.0):
             raise DmpcError(f"command_tol must be a finite number >= 0, got {command_tol}")
-        sampler_h = getattr(sampler, "horizon", None)
-        if isinstance(sampler_h, int) and sampler_h != self.horizon + 1:
-            raise DmpcError(f"the sampler plans {sampler_h} rows but horizon H={self.horizon} needs H+1 = "
+        sampler_rows = getattr(sampler, "length", None)
+        if isinstance(sampler_rows, int) and sampler_rows != self.horizon + 1:
+            raise DmpcError(f"the sampler plans {sampler_rows} rows but horizon H={self.horizon} needs H+1 = "
                             f"{self.horizon + 1}")
         scheduler = getattr(sampler, "scheduler", None)
         n_steps = getattr(scheduler, "num_inference_steps", None)
