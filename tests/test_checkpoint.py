@@ -6,6 +6,8 @@ import copy
 import hashlib
 import inspect
 import json
+import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -14,6 +16,7 @@ from safetensors.torch import save_file
 
 import dmpc.apps.train as train_mod
 import dmpc.io.checkpoint as ckpt_mod
+from dmpc.assets import ASSETS
 from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, MLPDenoiser, Normalizer
 from dmpc.errors import DmpcError
 from dmpc.io.checkpoint import (
@@ -24,8 +27,9 @@ from dmpc.io.checkpoint import (
     read_metadata,
     save_checkpoint,
 )
-from dmpc.layout import Field, Layout
+from dmpc.layout import Field, Layout, Trajectory
 from dmpc.models import build_model
+from dmpc.sampler import DiffusionSampler
 
 LAYOUT = Layout((Field("pos", 2, "state", ("x", "y")), Field("vel", 2), Field("act", 1, "action")))
 H = 7  # model sees H + 1 = 8 steps
@@ -107,7 +111,7 @@ def test_folder_form(tmp_path: Path) -> None:
 def test_json_records_layout_hashes_and_config(tmp_path: Path) -> None:
     wrapper, _ = _save(tmp_path / "go2")
     doc = json.loads((tmp_path / "go2.json").read_text())
-    assert doc["format"] == "dmpc-checkpoint" and doc["format_version"] == 1
+    assert doc["format"] == "dmpc-checkpoint" and doc["format_version"] == 2
     assert doc["layout"] == LAYOUT.to_dict()
     assert Layout.from_dict(doc["layout"]) == LAYOUT
     assert doc["weights_sha256"] == hashlib.sha256((tmp_path / "go2.safetensors").read_bytes()).hexdigest()
@@ -117,12 +121,54 @@ def test_json_records_layout_hashes_and_config(tmp_path: Path) -> None:
     assert doc["scheduler"]["class"] == "DDPMScheduler" and doc["scheduler"]["num_steps"] == 10
     assert doc["scheduler"]["beta_schedule"] == "cosine"
     assert doc["model"]["name"] == "unet" and doc["model"]["kwargs"]["channels"] == 8
+    assert doc["model"]["length"] == H + 1 and "horizon" not in doc["model"]  # L; the top-level horizon is H
     assert doc["horizon"] == H and doc["trajectory_length"] == H + 1 and doc["dt"] == 0.02
     assert doc["normalizer"]["mode"] == "minmax"
     assert doc["normalizer"]["scale"] == pytest.approx(wrapper.normalizer.scale.tolist())
     assert doc["weights"] == {"model": True, "ema": True}
     assert "created_utc" in doc and "git" not in json.dumps(doc).lower()
     assert read_metadata(tmp_path / "go2")["horizon"] == H
+
+
+def as_version_1(meta: Path) -> None:
+    """Rewrite a checkpoint's (or reward model's) JSON the way format version 1 wrote it: L under model.horizon."""
+    doc = json.loads(meta.read_text())
+    spec = doc["model"]
+    doc["model"] = {"name": spec["name"], "horizon": spec["length"], "dim": spec["dim"], "kwargs": spec["kwargs"]}
+    doc["format_version"] = 1
+    meta.write_text(json.dumps(doc, indent=2))
+
+
+@dataclass
+class _Reward:
+    total: torch.Tensor
+    terms: dict[str, torch.Tensor]
+
+
+def _home(traj: Trajectory) -> _Reward:
+    r = -traj.get("pos").pow(2).sum((1, 2))
+    return _Reward(r, {"home": r})
+
+
+def test_version_1_checkpoints_load_and_plan_identically(tmp_path: Path) -> None:
+    """A file whose build spec names L ``horizon`` (version 1: the shipped assets, older runs) still loads."""
+    _save(tmp_path / "new")
+    for suffix in (".json", ".safetensors"):
+        shutil.copy(tmp_path / f"new{suffix}", tmp_path / f"old{suffix}")
+    as_version_1(tmp_path / "old.json")
+    old, new = load_checkpoint(tmp_path / "old", "cpu"), load_checkpoint(tmp_path / "new", "cpu")
+    assert old.meta["format_version"] == 1 and old.meta["model"]["horizon"] == H + 1
+    assert old.wrapper.length == new.wrapper.length == H + 1 and old.horizon == new.horizon == H
+    plans = []
+    for loaded in (old, new):
+        sampler = DiffusionSampler(loaded.wrapper, DDIMScheduler(10, 4), _home, None, LAYOUT, 0.02, n_candidates=3)
+        plans.append(sampler.plan(torch.zeros(2, 4), generator=torch.Generator().manual_seed(0)))
+    assert torch.equal(plans[0].candidates, plans[1].candidates) and torch.equal(plans[0].reward, plans[1].reward)
+    save_checkpoint(tmp_path / "again", old.wrapper, old.scheduler(), _meta())  # re-saved: version 2
+    again = read_metadata(tmp_path / "again")
+    assert again["format_version"] == 2 and again["model"]["length"] == H + 1 and "horizon" not in again["model"]
+    shipped = load_checkpoint(ASSETS / "go2_walk_small", "cpu")  # written before the rename
+    assert shipped.wrapper.length == shipped.meta["trajectory_length"] == shipped.horizon + 1
 
 
 def test_ema_only_checkpoint_is_smaller(tmp_path: Path) -> None:

@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +89,27 @@ def test_save_load_round_trip_same_predictions(fitted: tuple[Path, dict]) -> Non
     k = torch.full((windows.shape[0],), 2)
     assert not torch.allclose(rm.model(windows, k), pred)  # the step is an input
     assert not any(p.requires_grad for p in rm.model.parameters())
+
+
+def test_version_1_reward_models_load_with_the_same_predictions(fitted: tuple[Path, dict],
+                                                                 tmp_path: Path) -> None:
+    """A reward model whose net spec names L ``horizon`` (format version 1, the shipped ones) still loads."""
+    out, _ = fitted
+    doc = json.loads((out / "reward_model.json").read_text())
+    assert doc["format_version"] == 2 and doc["model"]["length"] == L and "horizon" not in doc["model"]
+    old = tmp_path / "old"
+    shutil.copytree(out, old)
+    spec = doc["model"]
+    doc["model"] = {"name": spec["name"], "horizon": spec["length"], "dim": spec["dim"], "kwargs": spec["kwargs"]}
+    doc["format_version"] = 1
+    (old / "reward_model.json").write_text(json.dumps(doc))
+    a, b = load_reward_model(out), load_reward_model(old)
+    assert a.model.length == b.model.length == L and a.horizon == b.horizon == H
+    windows, _, _ = synthetic(n_episodes=2, seed=6)
+    k = torch.full((windows.shape[0],), 3)
+    assert torch.equal(a.model(windows, k), b.model(windows, k))
+    shipped = load_reward_model("base_height")  # written before the rename
+    assert shipped.model.length == shipped.meta["trajectory_length"] == shipped.horizon + 1
 
 
 def _term(path: Path, layout: Layout = LAYOUT, horizon: int = L, dt: float = DT, **params: object):  # noqa: ANN202

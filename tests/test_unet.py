@@ -102,9 +102,9 @@ def test_default_unet_size() -> None:
 def test_build_spec_rebuilds_the_same_network() -> None:
     model = build_model("unet", 12, 6, channels=8, channel_mults=[1, 2], groups=4)
     spec = json.loads(json.dumps(model.build_spec))
-    assert spec["name"] == "unet" and spec["horizon"] == 12 and spec["dim"] == 6
+    assert spec["name"] == "unet" and spec["length"] == 12 and "horizon" not in spec and spec["dim"] == 6
     assert spec["kwargs"]["channel_mults"] == [1, 2] and spec["kwargs"]["kernel_size"] == 5  # defaults filled in
-    twin = build_model(spec["name"], spec["horizon"], spec["dim"], **spec["kwargs"])
+    twin = build_model(spec["name"], spec["length"], spec["dim"], **spec["kwargs"])
     twin.load_state_dict(model.state_dict())
     x, k = torch.randn(2, 12, 6), torch.tensor([3, 9])
     assert torch.equal(model(x, k), twin(x, k))

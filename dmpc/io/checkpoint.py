@@ -12,12 +12,16 @@ A checkpoint is two files side by side::
 reading, a folder without ``checkpoint.json`` but with exactly one ``<name>.json`` +
 ``<name>.safetensors`` pair means that pair.
 
-The JSON (``format: "dmpc-checkpoint"``, ``format_version: 1``) records: how to rebuild the model
-(``model``: name, trajectory length, dim and every constructor argument), the layout
+The JSON (``format: "dmpc-checkpoint"``, ``format_version: 2``) records: how to rebuild the model
+(``model``: name, trajectory length L as ``length``, dim and every constructor argument), the layout
 (``Layout.to_dict()``), the planner horizon H (the model sees H + 1 steps) and control period dt,
 the normalizer (mode and stats, also as tensors), the scheduler config (``Scheduler.to_config()``:
 class, K, beta schedule), the training step, config and its sha256, the dataset path and its
 file's sha256, and UTC timestamps. No git information is stored.
+
+Version 1 (the shipped assets, older runs) differs only in the model's key for L: ``model.horizon``
+(which meant L = H + 1 there, not H); readers take ``model.length`` or, failing that, that key.
+The top-level ``horizon`` (H) and ``trajectory_length`` (L) mean the same in both versions.
 
 Both files are written to a temporary name and moved into place with ``os.replace``, weights first,
 so a reader never sees a half-written file; a JSON whose weights hash does not match is refused.
@@ -47,7 +51,7 @@ from dmpc.layout import Layout
 from dmpc.models import build_model
 
 FORMAT = "dmpc-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the build spec says length (L), 1 said horizon for it
 FOLDER_STEM = "checkpoint"
 _SUFFIXES = (".safetensors", ".json")
 
@@ -307,11 +311,16 @@ class ModelDoc:
     weights_sha256: str
 
 
+def spec_length(spec: dict[str, Any]) -> int:
+    """L from a model's build spec: ``length`` (format version 2), else the version-1 key ``horizon``."""
+    return int(spec["length"] if "length" in spec or "horizon" not in spec else spec["horizon"])
+
+
 def model_doc(doc: dict[str, Any], where: Path, what: str) -> ModelDoc:
     """The :class:`ModelDoc` of a checkpoint's or reward model's JSON ``doc`` (``what`` names it in errors)."""
     try:
         spec = doc["model"]
-        out = ModelDoc(name=str(spec.get("name", "")), length=int(spec["horizon"]), dim=int(spec["dim"]),
+        out = ModelDoc(name=str(spec.get("name", "")), length=spec_length(spec), dim=int(spec["dim"]),
                        kwargs=dict(spec["kwargs"]), layout=Layout.from_dict(doc["layout"]),
                        horizon=int(doc["horizon"]), dt=float(doc["dt"]), scheduler=dict(doc["scheduler"]),
                        normalizer=dict(doc["normalizer"]), weights_sha256=str(doc["weights_sha256"]))

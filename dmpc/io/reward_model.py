@@ -4,7 +4,8 @@ The folder written by ``dmpc train-reward`` holds ``reward_model.safetensors`` (
 ``normalizer.offset``, ``normalizer.scale``, ``label.mean``, ``label.std``) and ``reward_model.json``
 (format ``dmpc-reward-model``: the network spec, layout, H, dt, label, normalizers, scheduler, held-out
 error, training config, dataset path + sha256, the weights' sha256). Both are written atomically
-(weights first).
+(weights first). Format version 2; version 1 (the shipped reward models) names the net's L ``horizon``
+in its spec instead of ``length`` and is read as well.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from dmpc.layout import Layout
 from dmpc.models.reward_net import RewardModel, RewardNet
 
 FORMAT = "dmpc-reward-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the net's spec says length (L), 1 said horizon (see dmpc.io.checkpoint)
 FILE_STEM = "reward_model"
 #: Where the shipped reward models live; a term's ``checkpoint: NAME`` falls back to ``SHIPPED_DIR / NAME``.
 SHIPPED_DIR = REWARD_MODELS

@@ -5,7 +5,7 @@ Every model implements :class:`dmpc.diffusion.Denoiser`:
 ``length`` attribute) is the trajectory length it sees: the planner's H plus the current step.
 
     model = build_model("unet", length=12, dim=60, channels=32)
-    model.build_spec   # {"name": "unet", "horizon": 12, "dim": 60, "kwargs": {... all arguments ...}}
+    model.build_spec   # {"name": "unet", "length": 12, "dim": 60, "kwargs": {... all arguments ...}}
 
 A model class takes L and D as its first two parameters, in that order, whatever it names them
 (``build_model`` passes them positionally); every further parameter is a keyword argument.
@@ -98,7 +98,7 @@ def build_model(name: str, length: int, dim: int, **kwargs: Any) -> nn.Module:
         model = cls(int(length), int(dim), **full)
     except (TypeError, ValueError, RuntimeError) as exc:  # e.g. a string where a number belongs
         raise DmpcError(f"model '{name}': {type(exc).__name__}: {exc}") from None
-    model.build_spec = {"name": name, "horizon": int(length), "dim": int(dim), "kwargs": full}
+    model.build_spec = {"name": name, "length": int(length), "dim": int(dim), "kwargs": full}
     return model
 
 

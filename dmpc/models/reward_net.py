@@ -56,7 +56,7 @@ class RewardNet(nn.Module):
         self.blocks = nn.ModuleList(_FiLMBlock(channels, kernel_size, groups) for _ in range(depth))
         self.head = nn.Sequential(nn.Mish(), nn.Flatten(), nn.Linear(channels * length, channels), nn.Mish(),
                                   nn.Linear(channels, 1))
-        self.build_spec = {"name": "reward_conv", "horizon": self.length, "dim": self.dim,
+        self.build_spec = {"name": "reward_conv", "length": self.length, "dim": self.dim,
                            "kwargs": {"channels": channels, "depth": depth, "kernel_size": kernel_size,
                                       "emb_dim": emb_dim}}
 
