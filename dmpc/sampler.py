@@ -5,7 +5,8 @@ Shapes:
     E  environments planned at once (one initial state each)
     N  candidates per environment
     B  = E * N, the one batch every step runs on; row b = e * N + n (environment-major)
-    H, D  trajectory length and per-step width (``Layout.dim``), S = number of state columns
+    L, D  trajectory length (rows) and per-step width (``Layout.dim``), S = number of state columns
+    H  = L - 1, the planner horizon: the steps planned after the current one (row 0)
 
 Every tensor that leaves or enters this module is in physical units. The scheduler's math runs in
 the model's normalized space, so each reverse step is wrapped in normalize / unnormalize.
@@ -40,7 +41,7 @@ deviations) whatever the terms' scales; ``total`` normalizes the gradient of the
 move. docs/runtime.md ("Guidance") has the measured effect and cost of every knob.
 
 Warm starts. A warm start is the previous plan shifted in time; only its first ``warm_rows`` rows
-are real, the rest is padding the shift left behind (with H = 11 and D = 3, 8 of the 12 rows).
+are real, the rest is padding the shift left behind (with H = 11 and replan margin 3, 8 of the L = 12 rows).
 Noised to step K-m = 3 of 10 and denoised for 3 steps, a padded tail of repeated rows is never
 regrown into a gait and the robot stops. With ``warm_tail="prior"`` (the default) the sampler
 fills those rows with the model's own x0 prediction from pure noise at the first step of the
@@ -98,11 +99,11 @@ DEFAULT_GUIDANCE_SCALE: dict[str, float] = {"x0": 5.0, "universal": 5.0, "paper"
 class PlanResult:
     """The outcome of one ``DiffusionSampler.plan`` call (physical units, E environments, N candidates)."""
 
-    trajectory: torch.Tensor  # (E, H, D) best candidate per environment
+    trajectory: torch.Tensor  # (E, L, D) best candidate per environment
     reward: torch.Tensor  # (E,) its total reward
     reward_terms: dict[str, torch.Tensor]  # name -> (E,) its per-term rewards
     violation: torch.Tensor  # (E,) its constraint violation (0 when no constraint set)
-    candidates: torch.Tensor  # (E, N, H, D) all final candidates
+    candidates: torch.Tensor  # (E, N, L, D) all final candidates
     candidate_rewards: torch.Tensor  # (E, N) their total rewards
     candidate_terms: dict[str, torch.Tensor] = field(default_factory=dict)  # name -> (E, N)
     candidate_violation: torch.Tensor | None = None  # (E, N)
@@ -212,7 +213,7 @@ class DiffusionSampler:
         return self.wrapper.length
 
     def _impose_s0(self, tau: torch.Tensor, s0_rep: torch.Tensor) -> torch.Tensor:
-        """(B, H, D) with tau[:, 0, state columns] := s0 (in place; returns tau)."""
+        """(B, L, D) with tau[:, 0, state columns] := s0 (in place; returns tau)."""
         tau[:, 0, self._state_cols] = s0_rep
         return tau
 
@@ -225,7 +226,7 @@ class DiffusionSampler:
         return out
 
     def _reward_grad(self, tau: torch.Tensor, k_prev: torch.Tensor) -> torch.Tensor:
-        """(B, H, D) -> (B, H, D) grad_tau R(tau), physical units, on a detached leaf."""
+        """(B, L, D) -> (B, L, D) grad_tau R(tau), physical units, on a detached leaf."""
         with torch.enable_grad():
             leaf = tau.detach().requires_grad_(True)
             total = self._evaluate(leaf, k_prev).total
@@ -237,7 +238,7 @@ class DiffusionSampler:
     def apply_guidance(self, tau: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The paper's step (2) after the reverse step from ``k``: tau + lambda * Sigma_k * scale**2 * grad_tau R(tau).
 
-        ``tau`` (B, H, D) is physical, at noise level prev_timestep(k) (passed to the reward as
+        ``tau`` (B, L, D) is physical, at noise level prev_timestep(k) (passed to the reward as
         ``Trajectory.k``). Returns the updated trajectory and a 0-dim bool tensor, True when the
         gradient is finite (no host sync). Where Sigma_k = 0 the reward is not evaluated.
         """
@@ -246,7 +247,7 @@ class DiffusionSampler:
         if sigma_k <= 0.0 or self.guidance_scale == 0.0:
             return tau, finite
         k_prev = torch.full((tau.shape[0],), self.scheduler.prev_timestep(k), dtype=torch.long, device=tau.device)
-        grad = self._reward_grad(tau, k_prev)  # (B, H, D)
+        grad = self._reward_grad(tau, k_prev)  # (B, L, D)
         step = (self.guidance_scale * sigma_k) * self.wrapper.scale.square()  # (D,) physical covariance * lambda
         return tau + step * grad, torch.isfinite(grad).all()
 
@@ -303,7 +304,7 @@ class DiffusionSampler:
 
     def _direction(self, y: torch.Tensor, s0_rows: torch.Tensor,
                    pullback: Callable[[torch.Tensor], torch.Tensor] | None) -> torch.Tensor:
-        """(B, H, D) normalized: the ascent direction of R at the normalized trajectory ``y``.
+        """(B, L, D) normalized: the ascent direction of R at the normalized trajectory ``y``.
 
         R is evaluated on ``y`` with s0 imposed (k = None: a clean estimate); each part's gradient
         (:class:`~dmpc.rewards.gradient.RewardGradient`) is taken in physical units and carried to
@@ -323,9 +324,9 @@ class DiffusionSampler:
 
     def predict(self, x_k: torch.Tensor, k: int, s0_rows: torch.Tensor, repeat: int = 1
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The (guided) x0 prediction at step ``k``: (x0_hat (R, H, D) normalized, 0-dim bool: finite direction).
+        """The (guided) x0 prediction at step ``k``: (x0_hat (R, L, D) normalized, 0-dim bool: finite direction).
 
-        ``x_k`` (M, H, D) normalized; the model's prediction is repeated ``repeat`` times per row
+        ``x_k`` (M, L, D) normalized; the model's prediction is repeated ``repeat`` times per row
         (``repeat_interleave``, R = M * repeat) and ``s0_rows`` (R, S) are the initial states of the R rows.
         Without guidance, or in the paper's mode, this is the model's prediction. In modes ``x0`` /
         ``universal`` it is moved ``guidance_substeps`` times by lambda_k * direction (not where lambda_k = 0).
@@ -356,7 +357,7 @@ class DiffusionSampler:
         return x0, finite
 
     def prior_tail(self, s0: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-        """(E, S) -> (B, H, D) normalized: the model's x0 prediction from noise at the schedule's first step.
+        """(E, S) -> (B, L, D) normalized: the model's x0 prediction from noise at the schedule's first step.
 
         One prediction per environment (the model runs on E rows, not B), the initial state imposed on
         row 0 of the noise so that it continues from it, repeated for the N candidates; with guidance
@@ -365,8 +366,8 @@ class DiffusionSampler:
         Used to fill the rows of a warm start that the shifted plan does not cover.
         """
         wrapper, N = self.wrapper, self.n_candidates
-        E, H, D = s0.shape[0], self.length, self.layout.dim
-        noise = torch.randn((E, H, D), generator=generator, device=s0.device, dtype=wrapper.dtype)
+        E, L, D = s0.shape[0], self.length, self.layout.dim
+        noise = torch.randn((E, L, D), generator=generator, device=s0.device, dtype=wrapper.dtype)
         x = wrapper.normalize(self._impose_s0(wrapper.unnormalize(noise), s0.to(wrapper.dtype)))
         k = self.scheduler.timesteps_from(0)[0]
         s0_rep = s0.to(wrapper.dtype).repeat_interleave(N, dim=0)
@@ -387,7 +388,7 @@ class DiffusionSampler:
             if skip_steps != 0:
                 raise DmpcError(f"skip_steps = {skip_steps} needs a warm_start trajectory")
         elif warm_start.shape != (s0.shape[0], self.length, self.layout.dim):
-            raise DmpcError(f"warm_start must be (E, H, D) = ({s0.shape[0]}, {self.length}, {self.layout.dim}), "
+            raise DmpcError(f"warm_start must be (E, L, D) = ({s0.shape[0]}, {self.length}, {self.layout.dim}), "
                             f"got {tuple(warm_start.shape)}")
         if warm_rows is not None and (isinstance(warm_rows, bool) or not isinstance(warm_rows, int)
                                       or not 1 <= warm_rows <= self.length):
@@ -397,7 +398,7 @@ class DiffusionSampler:
     @torch.no_grad()
     def plan(self, s0: torch.Tensor, warm_start: torch.Tensor | None = None, skip_steps: int = 0,
              generator: torch.Generator | None = None, warm_rows: int | None = None) -> PlanResult:
-        """Plan from initial states ``s0`` (E, S); optionally warm-start from ``warm_start`` (E, H, D).
+        """Plan from initial states ``s0`` (E, S); optionally warm-start from ``warm_start`` (E, L, D).
 
         ``skip_steps`` = m: the number of the scheduler's ``num_inference_steps`` reverse steps that
         the warm start replaces; the given trajectory is noised to ``scheduler.timesteps_from(m)[0]``
@@ -409,7 +410,7 @@ class DiffusionSampler:
         """
         self._check_inputs(s0, warm_start, skip_steps, generator, warm_rows)
         wrapper, sch, N = self.wrapper, self.scheduler, self.n_candidates
-        E, H, D = s0.shape[0], self.length, self.layout.dim
+        E, L, D = s0.shape[0], self.length, self.layout.dim
         B = E * N
         device, dtype = s0.device, wrapper.dtype
         timesteps = sch.timesteps_from(skip_steps)
@@ -420,24 +421,24 @@ class DiffusionSampler:
         ok_grad = torch.ones((), dtype=torch.bool, device=device)
 
         # 0. initialise tau^K: N(0, I) in normalized space, or the warm start noised to timesteps[0]
-        noise = torch.randn((B, H, D), generator=generator, device=device, dtype=dtype)
+        noise = torch.randn((B, L, D), generator=generator, device=device, dtype=dtype)
         if warm_start is None:
             x = noise
         else:
-            x0_warm = wrapper.normalize(warm_start.to(dtype)).repeat_interleave(N, dim=0)  # (B, H, D)
-            if warm_rows is not None and warm_rows < H and self.warm_tail == "prior":  # 0a. regrow the tail
+            x0_warm = wrapper.normalize(warm_start.to(dtype)).repeat_interleave(N, dim=0)  # (B, L, D)
+            if warm_rows is not None and warm_rows < L and self.warm_tail == "prior":  # 0a. regrow the tail
                 x0_warm = torch.cat([x0_warm[:, :warm_rows], self.prior_tail(s0, generator)[:, warm_rows:]], 1)
             x = sch.add_noise(x0_warm, noise, timesteps[0])
-        tau = self._impose_s0(wrapper.unnormalize(x), s0_rep)  # (B, H, D) physical
+        tau = self._impose_s0(wrapper.unnormalize(x), s0_rep)  # (B, L, D) physical
 
         paper = guide and self.guidance_mode == "paper"
         for k in timesteps:
             # 1. reverse step: the model's x0 prediction (modes x0 / universal: moved up R), then k -> k_prev
-            x_k = wrapper.normalize(tau)  # (B, H, D) normalized
-            x0_pred, finite = self.predict(x_k, k, s0_rep)  # (B, H, D) normalized
+            x_k = wrapper.normalize(tau)  # (B, L, D) normalized
+            x0_pred, finite = self.predict(x_k, k, s0_rep)  # (B, L, D) normalized
             ok_model &= all_finite(x0_pred)
             ok_grad &= finite
-            tau = wrapper.unnormalize(sch.step(x0_pred, k, x_k, generator))  # (B, H, D) physical, step k_prev
+            tau = wrapper.unnormalize(sch.step(x0_pred, k, x_k, generator))  # (B, L, D) physical, step k_prev
 
             # 2. the paper's guidance: tau += lambda * Sigma_k * scale^2 * grad R(tau)   (skipped where Sigma_k = 0)
             if paper:
@@ -464,7 +465,7 @@ class DiffusionSampler:
             where = ["the model's x0 prediction", "the reward gradient", "the trajectory", "the reward"]
             bad = ", ".join(w for w, f in zip(where, flags, strict=True) if not f)
             raise NonFinitePlanError(f"plan produced NaN/inf in {bad} (steps {timesteps})")
-        cand = tau.view(E, N, H, D)
+        cand = tau.view(E, N, L, D)
         cand_r = total.view(E, N)
         best = cand_r.argmax(dim=1)  # (E,)
         rows = torch.arange(E, device=device)

@@ -415,12 +415,12 @@ def test_nan_plan_through_a_builtin_projection_is_a_failed_plan() -> None:
             total = traj.data.sum((1, 2))
             return type("R", (), {"total": total, "terms": {}})()
 
-    layout, horizon = point_mass_layout(), 10
-    box = registry.get("constraint", "box").bind(BuildContext(layout=layout, length=horizon, dt=DT),
+    layout, length = point_mass_layout(), 10
+    box = registry.get("constraint", "box").bind(BuildContext(layout=layout, length=length, dt=DT),
                                                  {"field": "force", "low": -1.0, "high": 1.0}, "constraints.box")
     box.name = "force_box"  # the task loader names a set after its YAML key
-    normalizer = Normalizer.fit(torch.randn(64, horizon, layout.dim, generator=torch.Generator().manual_seed(0)))
-    sampler = DiffusionSampler(DenoiserWrapper(NaNDenoiser(horizon, layout.dim), normalizer), DDPMScheduler(5),
+    normalizer = Normalizer.fit(torch.randn(64, length, layout.dim, generator=torch.Generator().manual_seed(0)))
+    sampler = DiffusionSampler(DenoiserWrapper(NaNDenoiser(length, layout.dim), normalizer), DDPMScheduler(5),
                                Reward(), box, layout, DT, n_candidates=4)  # type: ignore[arg-type]
     with pytest.raises(NonFinitePlanError) as exc:
         sampler.plan(torch.zeros(2, 4), generator=torch.Generator().manual_seed(0))

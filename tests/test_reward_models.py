@@ -112,10 +112,10 @@ def test_version_1_reward_models_load_with_the_same_predictions(fitted: tuple[Pa
     assert shipped.model.length == shipped.meta["trajectory_length"] == shipped.horizon + 1
 
 
-def _term(path: Path, layout: Layout = LAYOUT, horizon: int = L, dt: float = DT, **params: object):  # noqa: ANN202
+def _term(path: Path, layout: Layout = LAYOUT, length: int = L, dt: float = DT, **params: object):  # noqa: ANN202
     registry.load_builtins()
     info = registry.get("reward", "neural_reward")
-    return info.bind(BuildContext(layout=layout, length=horizon, dt=dt), {"checkpoint": str(path), **params},
+    return info.bind(BuildContext(layout=layout, length=length, dt=dt), {"checkpoint": str(path), **params},
                      where="rewards.nr.params")
 
 
@@ -166,7 +166,7 @@ def test_layout_horizon_and_dt_mismatch_refused(fitted: tuple[Path, dict]) -> No
     assert "\n" not in msg and "rewards.nr.params" in msg and "layout" in msg
     assert "'vel' only in the reward model" in msg and "'speed' only in the task" in msg
     with pytest.raises(DmpcError, match="windows of 6 steps"):
-        _term(out, horizon=9)
+        _term(out, length=9)
     with pytest.raises(DmpcError, match="dt"):
         _term(out, dt=0.02)
     with pytest.raises(DmpcError, match="reward model not found: nowhere"):

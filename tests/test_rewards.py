@@ -19,7 +19,7 @@ from dmpc.rewards.composite import TermFn
 JOINTS = tuple(f"{leg}_{part}" for leg in ("FR", "FL", "RR", "RL") for part in ("hip", "thigh", "calf"))
 XYZ = ("x", "y", "z")
 DT = 0.02
-H = 4
+L = 4
 
 BUILTINS = [
     "joint_posture_l2", "joint_range_l2", "joint_vel_l2", "joint_acc_l2", "mech_power_l1",
@@ -46,19 +46,19 @@ def robot_layout(action_names: bool = True) -> Layout:
 LAYOUT = robot_layout()
 
 
-def ctx(layout: Layout = LAYOUT, horizon: int = H) -> BuildContext:
-    return BuildContext(layout, horizon, DT)
+def ctx(layout: Layout = LAYOUT, length: int = L) -> BuildContext:
+    return BuildContext(layout, length, DT)
 
 
 def build(name: str, params: dict[str, Any] | None = None, layout: Layout = LAYOUT) -> TermFn:
     return registry.get("reward", name).bind(ctx(layout), params or {}, where=f"rewards.{name}")
 
 
-def make_traj(batch: int = 2, horizon: int = H, layout: Layout = LAYOUT, dtype: torch.dtype = torch.float32,
+def make_traj(batch: int = 2, length: int = L, layout: Layout = LAYOUT, dtype: torch.dtype = torch.float32,
               seed: int = 0, **fields: torch.Tensor) -> Trajectory:
-    """Random trajectory; keyword fields (B, H, w) overwrite the named blocks."""
+    """Random trajectory; keyword fields (B, L, w) overwrite the named blocks."""
     g = torch.Generator().manual_seed(seed)
-    data = torch.randn(batch, horizon, layout.dim, generator=g, dtype=dtype)
+    data = torch.randn(batch, length, layout.dim, generator=g, dtype=dtype)
     for name, value in fields.items():
         data[..., layout.slice(name)] = value.to(dtype)
     return Trajectory(data, layout, DT)
@@ -81,7 +81,7 @@ def test_all_builtins_registered_with_doc_line() -> None:
 @pytest.mark.parametrize("name", BUILTINS)
 def test_batched_shape_and_gradient_finite(name: str) -> None:
     term = build(name, MIN_PARAMS.get(name))
-    traj = make_traj(batch=5, horizon=6)
+    traj = make_traj(batch=5, length=6)
     traj.data.requires_grad_(True)
     r = term(traj)
     assert r.shape == (5,)
@@ -165,7 +165,7 @@ def test_bad_element_suggests_name() -> None:
 # -- posture ---------------------------------------------------------------------------------------
 def test_joint_posture_l2_value() -> None:
     term = build("joint_posture_l2", {"elements": ["FR_hip", "RL_calf"], "target": [0.1, -0.2]})
-    traj = make_traj(batch=2, horizon=2)
+    traj = make_traj(batch=2, length=2)
     q = torch.tensor([[[0.1, -0.2], [0.3, 0.0]],     # errors (0,0), (0.2, 0.2) -> 0, 0.08
                       [[1.1, -0.2], [0.1, -1.2]]])   # errors (1,0), (0,-1)     -> 1, 1
     set_cols(traj, "q", ["FR_hip", "RL_calf"], q)
@@ -193,7 +193,7 @@ def test_joint_posture_l2_scalar_target_and_gradient_direction() -> None:
 def test_joint_range_l2_value_and_one_sided() -> None:
     els = ["FR_thigh", "FL_thigh"]
     term = build("joint_range_l2", {"elements": els, "low": [-0.5, 0.0], "high": 0.5})
-    traj = make_traj(batch=1, horizon=2)
+    traj = make_traj(batch=1, length=2)
     # step 0: 0.7 (over by 0.2), 0.1 (inside); step 1: -0.8 (under by 0.3), -0.4 (under by 0.4)
     set_cols(traj, "q", els, torch.tensor([[[0.7, 0.1], [-0.8, -0.4]]]))
     expected = -(0.2**2 + 0.3**2 + 0.4**2) / 2
@@ -201,7 +201,7 @@ def test_joint_range_l2_value_and_one_sided() -> None:
     upper = build("joint_range_l2", {"elements": els, "high": 0.5})
     torch.testing.assert_close(upper(traj), torch.tensor([-(0.2**2) / 2]))
     # inside the range: exactly zero, zero gradient
-    inside = make_traj(batch=1, horizon=2)
+    inside = make_traj(batch=1, length=2)
     set_cols(inside, "q", els, torch.zeros(1, 2, 2))
     inside.data.requires_grad_(True)
     r = term(inside)
@@ -223,18 +223,18 @@ def test_joint_vel_and_acc_values() -> None:
     els = ["FR_calf", "RR_hip"]
     vel = build("joint_vel_l2", {"elements": els})
     acc = build("joint_acc_l2", {"elements": els})
-    traj = make_traj(batch=1, horizon=3)
+    traj = make_traj(batch=1, length=3)
     set_cols(traj, "qdot", els, torch.tensor([[[1.0, 0.0], [2.0, -1.0], [2.0, 1.0]]]))
     torch.testing.assert_close(vel(traj), torch.tensor([-(1 + 4 + 1 + 4 + 1.0)]))
     # differences (1, -1), (0, 2); divided by dt and squared
     torch.testing.assert_close(acc(traj), torch.tensor([-(1 + 1 + 0 + 4) / DT**2]))
-    one_step = make_traj(batch=2, horizon=1)
+    one_step = make_traj(batch=2, length=1)
     torch.testing.assert_close(acc(one_step), torch.zeros(2))
 
 
 # -- energy ----------------------------------------------------------------------------------------
 def _energy_traj(layout: Layout = LAYOUT) -> Trajectory:
-    traj = make_traj(batch=1, horizon=2, layout=layout)
+    traj = make_traj(batch=1, length=2, layout=layout)
     traj.data.zero_()
     j = ["FR_hip"]
     set_cols(traj, "q", j, torch.tensor([[[0.1], [0.2]]]))
@@ -267,7 +267,7 @@ def test_mech_power_positional_action_field() -> None:
 def test_mech_power_torque_field() -> None:
     layout = Layout((*LAYOUT.fields[:6], Field("tau", 12, elements=tuple(reversed(JOINTS)))))
     term = build("mech_power_l1", {"torque_field": "tau", "elements": ["FR_hip", "RL_calf"]}, layout=layout)
-    traj = make_traj(batch=1, horizon=2, layout=layout)
+    traj = make_traj(batch=1, length=2, layout=layout)
     traj.data.zero_()
     set_cols(traj, "qdot", ["FR_hip", "RL_calf"], torch.tensor([[[1.0, 2.0], [3.0, 0.0]]]))
     set_cols(traj, "tau", ["FR_hip", "RL_calf"], torch.tensor([[[-2.0, 1.0], [1.0, 5.0]]]))
@@ -275,7 +275,7 @@ def test_mech_power_torque_field() -> None:
 
 
 def test_mech_power_smooth_gives_gradient_at_zero() -> None:
-    traj = make_traj(batch=1, horizon=2)
+    traj = make_traj(batch=1, length=2)
     traj.data.zero_()  # zero torque and zero velocity: |.| has no useful gradient there
     sharp = build("mech_power_l1", {"kp": 10.0})
     smooth = build("mech_power_l1", {"kp": 10.0, "smooth": 0.1})
@@ -293,7 +293,7 @@ def test_mech_power_smooth_gives_gradient_at_zero() -> None:
 # -- balance ---------------------------------------------------------------------------------------
 def _gravity_traj(g: list[list[float]]) -> Trajectory:
     gt = torch.tensor([g])
-    return make_traj(batch=1, horizon=gt.shape[1], gravity=gt)
+    return make_traj(batch=1, length=gt.shape[1], gravity=gt)
 
 
 def test_gravity_align_value() -> None:
@@ -338,7 +338,7 @@ def test_gravity_tv_and_balance_values() -> None:
 # -- tracking --------------------------------------------------------------------------------------
 def test_velocity_tracking_value_with_command_field() -> None:
     term = build("velocity_tracking_exp", {"sigma": 0.5, "yaw_weight": 0.5})
-    traj = make_traj(batch=1, horizon=2)
+    traj = make_traj(batch=1, length=2)
     traj.data[..., LAYOUT.index("base_lin_vel", [0, 1])] = torch.tensor([[[1.0, 0.0], [0.5, 0.5]]])
     set_cols(traj, "base_ang_vel", ["z"], torch.tensor([[[0.2], [0.0]]]))
     set_cols(traj, "command", None, torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]]))
@@ -350,7 +350,7 @@ def test_velocity_tracking_value_with_command_field() -> None:
 def test_velocity_tracking_fixed_target_and_gradient() -> None:
     term = build("velocity_tracking_exp", {"target": [0.5, 0.0, 0.0], "sigma_yaw": 1.0})
     traj = make_traj(batch=2)
-    set_cols(traj, "command", None, torch.full((2, H, 3), 9.0))  # ignored when a target is given
+    set_cols(traj, "command", None, torch.full((2, L, 3), 9.0))  # ignored when a target is given
     data = traj.data.clone().requires_grad_(True)
     r = term(Trajectory(data, LAYOUT, DT))
     (grad,) = torch.autograd.grad(r.sum(), data)
@@ -368,7 +368,7 @@ def test_velocity_tracking_fixed_target_and_gradient() -> None:
 # -- field targets ---------------------------------------------------------------------------------
 def test_field_target_values() -> None:
     x = torch.tensor([[[1.0, -1.0, 0.0], [0.0, 0.0, 0.0]]])
-    traj = make_traj(batch=1, horizon=2, base_lin_vel=x)
+    traj = make_traj(batch=1, length=2, base_lin_vel=x)
     p = {"field": "base_lin_vel", "elements": [0, 1], "target": [0.5, 0.0]}
     # errors: (0.5, -1) and (-0.5, 0)
     torch.testing.assert_close(build("field_target_l1", p)(traj), torch.tensor([-(1.5 + 0.5) / 2]))
@@ -395,7 +395,7 @@ def test_field_target_gradient_toward_target() -> None:
 def test_other_layout_resolves_by_name() -> None:
     term = build("joint_posture_l2", {"elements": ["FL_calf"], "target": 1.0})
     other = Layout((Field("extra", 2), *LAYOUT.fields))
-    traj = make_traj(batch=1, horizon=1, layout=other)
+    traj = make_traj(batch=1, length=1, layout=other)
     set_cols(traj, "q", ["FL_calf"], torch.tensor([[[3.0]]]))
     torch.testing.assert_close(term(traj), torch.tensor([-4.0]))
 
@@ -453,7 +453,7 @@ def test_composite_nan_detection_names_term_and_rows() -> None:
 
 def test_composite_shape_check() -> None:
     def wrong(traj: Trajectory) -> torch.Tensor:
-        return traj.data.sum(-1)  # (B, H)
+        return traj.data.sum(-1)  # (B, L)
     comp = CompositeReward([("wrong", 1.0, wrong)])
     with pytest.raises(RewardShapeError, match="'wrong'.*shape"):
         comp(make_traj(batch=2))
@@ -499,17 +499,17 @@ def test_base_ang_vel_xy_l2_value_gradient_and_registration() -> None:
     info = registry.get("reward", "base_ang_vel_xy_l2")
     assert not info.is_class and info.doc.endswith("returns (B,).")
     term = build("base_ang_vel_xy_l2")
-    w = torch.tensor([[[0.5, -1.0, 3.0], [0.0, 2.0, -3.0], [1.0, 0.0, 0.0], [0.0, 0.0, 9.0]]])  # (1, H, 3)
+    w = torch.tensor([[[0.5, -1.0, 3.0], [0.0, 2.0, -3.0], [1.0, 0.0, 0.0], [0.0, 0.0, 9.0]]])  # (1, L, 3)
     traj = make_traj(batch=1, base_ang_vel=w)
-    expected = -((0.25 + 1.0) + 4.0 + 1.0 + 0.0) / H  # the yaw rate (z) is not read
+    expected = -((0.25 + 1.0) + 4.0 + 1.0 + 0.0) / L  # the yaw rate (z) is not read
     torch.testing.assert_close(term(traj), torch.tensor([expected]))
     traj.data.requires_grad_(True)
     term(traj).sum().backward()
     g = traj.data.grad[..., LAYOUT.index("base_ang_vel")]
-    torch.testing.assert_close(g[..., :2], -2.0 * w[..., :2] / H)  # pushes roll/pitch rate to zero
+    torch.testing.assert_close(g[..., :2], -2.0 * w[..., :2] / L)  # pushes roll/pitch rate to zero
     assert float(g[..., 2].abs().max()) == 0.0 and float(traj.data.grad.abs().sum()) == float(g.abs().sum())
     only_x = build("base_ang_vel_xy_l2", {"elements": ["x"]})
-    torch.testing.assert_close(only_x(Trajectory(traj.data.detach(), LAYOUT, DT)), torch.tensor([-(0.25 + 1.0) / H]))
+    torch.testing.assert_close(only_x(Trajectory(traj.data.detach(), LAYOUT, DT)), torch.tensor([-(0.25 + 1.0) / L]))
 
 
 # -- terms that give guidance no gradient ----------------------------------------------------------

@@ -1,6 +1,6 @@
 """Compiled inference for a denoiser: the same forward, traced or compiled, with eager as the fallback.
 
-    fast = compiled_denoiser(model, "auto")   # a Denoiser: forward(x_k (B, H, D), k (B,)) as before
+    fast = compiled_denoiser(model, "auto")   # a Denoiser: forward(x_k (B, L, D), k (B,)) as before
 
 Modes (``planner.compile``):
 

@@ -51,7 +51,7 @@ class Normalizer(nn.Module):
 
     @classmethod
     def fit(cls, data: torch.Tensor, mode: str = "meanstd", eps: float = 1e-6) -> Normalizer:
-        """Fit from physical data (..., D): every leading dimension is pooled (e.g. (N, H, D))."""
+        """Fit from physical data (..., D): every leading dimension is pooled (e.g. (N, L, D))."""
         if mode not in NORM_MODES:
             raise unknown("normalizer mode", str(mode), NORM_MODES)
         if data.ndim < 2 or data.shape[0] == 0:

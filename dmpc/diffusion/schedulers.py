@@ -220,7 +220,7 @@ class DDPMScheduler(Scheduler):
 
     def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
-        """One reverse step k -> k-1.  x0_pred, x_k: (B, H, D) normalized -> x_{k-1}: (B, H, D)."""
+        """One reverse step k -> k-1.  x0_pred, x_k: (B, L, D) normalized -> x_{k-1}: (B, L, D)."""
         k = self._check_step(k)
         c0, ck, var = self.posterior_coefficients(k)
         mean = c0 * self._clip(x0_pred) + ck * x_k
@@ -264,7 +264,7 @@ class DDIMScheduler(Scheduler):
 
     def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
-        """One reverse step k -> prev_timestep(k).  x0_pred, x_k: (B, H, D) normalized."""
+        """One reverse step k -> prev_timestep(k).  x0_pred, x_k: (B, L, D) normalized."""
         k = self._check_step(k)
         p = self._prev[k]
         a_k, a_p = self._abar[k], self._abar[p]

@@ -2,10 +2,10 @@
 
 Loss (the paper's denoising objective, optionally reward-weighted), computed in normalized space:
 
-    x0  = normalize(tau)                      (B, H, D)
-    k   ~ U{1..K},  eps ~ N(0, I)             (B,), (B, H, D)
-    x_k = sqrt(abar_k) x0 + sqrt(1 - abar_k) eps
-    L   = mean_b  w_b * mean_{h,d} (model(x_k, k) - x0)^2
+    x0   = normalize(tau)                     (B, L, D), L = H + 1 rows
+    k    ~ U{1..K},  eps ~ N(0, I)            (B,), (B, L, D)
+    x_k  = sqrt(abar_k) x0 + sqrt(1 - abar_k) eps
+    loss = mean_b  w_b * mean_{l,d} (model(x_k, k) - x0)^2
 
 ``w`` are per-sample weights (None = all ones); for reward-weighted finetuning pass weights that
 are already normalized to mean 1 over the data (the caller owns the top-K filter and temperature).
@@ -34,13 +34,13 @@ def x0_loss(
     k: torch.Tensor | None = None,
     noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Scalar x0-prediction MSE of ``wrapper.model`` on the physical batch ``tau_phys`` (B, H, D).
+    """Scalar x0-prediction MSE of ``wrapper.model`` on the physical batch ``tau_phys`` (B, L, D).
 
     ``cond_idx``: columns of the first step that are given at sampling time (the sampler imposes
     s0 on ``layout.indices("state")``). When set, those entries of x_k are replaced by their clean
     values, so the model trains on the inputs it will see when planning. None: plain objective.
 
-    ``k`` (B,) and ``noise`` (B, H, D): the diffusion steps and the noise to use instead of drawing
+    ``k`` (B,) and ``noise`` (B, L, D): the diffusion steps and the noise to use instead of drawing
     them from ``generator`` (which draws k first, then the noise). A data-parallel rank passes its
     rows of the draws made for the whole minibatch (:mod:`dmpc.apps.distributed`).
     """
@@ -106,7 +106,7 @@ def fit(
     generator: torch.Generator | None = None,
     callback: Callable[[int, float], None] | None = None,
 ) -> list[float]:
-    """Train ``wrapper.model`` with AdamW on minibatches drawn uniformly from ``data`` (N, H, D), physical.
+    """Train ``wrapper.model`` with AdamW on minibatches drawn uniformly from ``data`` (N, L, D), physical.
 
     The normalizer is not touched (fit it from the same data beforehand). ``weights`` (N,) are per-
     window loss weights. The learning rate decays along a cosine to 10 % when ``cosine_decay``.
@@ -116,7 +116,7 @@ def fit(
     if steps < 1 or batch_size < 1 or not lr > 0:
         raise DmpcError(f"fit needs steps >= 1, batch_size >= 1 and lr > 0; got {steps}, {batch_size}, {lr}")
     if data.ndim != 3 or data.shape[0] == 0:
-        raise DmpcError(f"training data must be a non-empty (N, H, D) tensor, got {tuple(data.shape)}")
+        raise DmpcError(f"training data must be a non-empty (N, L, D) tensor, got {tuple(data.shape)}")
     device = wrapper.device
     data = data.to(device=device, dtype=wrapper.dtype)
     if weights is not None:
