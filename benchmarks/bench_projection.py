@@ -134,7 +134,7 @@ def old_fast_path(s: ConstraintSet, ctx: BuildContext) -> Callable[[torch.Tensor
     if not isinstance(s, C.Intersection) and isinstance(s, (C.Box, C.NormBall, C.AffineEq)):
         return None  # closed forms, untouched
     blocks = [b for m in members for b in m.blocks()]  # type: ignore[attr-defined]
-    proj = FastProjector(blocks, ctx.horizon, ctx.layout.dim, structured=False)
+    proj = FastProjector(blocks, ctx.length, ctx.layout.dim, structured=False)
     return proj.project
 
 
