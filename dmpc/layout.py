@@ -3,11 +3,11 @@
 Shapes, stated once for the whole package:
 
     B  batch (candidates x envs, flattened)
-    H  trajectory length in steps (the planner's horizon plus the current step)
+    L  trajectory length in rows: the current step plus the planner horizon H (L = H + 1)
     D  width of one step's vector = sum of all field widths (states first, then actions,
        in the order the layout declares them)
 
-A trajectory tensor is always (B, H, D), in physical units. Rewards and constraints never index
+A trajectory tensor is always (B, L, D), in physical units. Rewards and constraints never index
 it with raw numbers: they name a field (``"q"``) and optionally elements (``["RL_calf"]``), and
 the :class:`Layout` turns the names into indices.
 """
@@ -160,7 +160,7 @@ class Layout:
 
 @dataclass
 class Trajectory:
-    """A (B, H, D) tensor read through its layout.
+    """A (B, L, D) tensor read through its layout.
 
     ``k`` is the diffusion step of each batch row when the tensor is still noisy (neural reward
     models use it); it is None for clean trajectories.
@@ -173,18 +173,19 @@ class Trajectory:
 
     def __post_init__(self) -> None:
         if self.data.ndim != 3 or self.data.shape[-1] != self.layout.dim:
-            raise ValueError(f"trajectory must be (B, H, {self.layout.dim}); got {tuple(self.data.shape)}")
+            raise ValueError(f"trajectory must be (B, L, {self.layout.dim}); got {tuple(self.data.shape)}")
 
     @property
     def batch(self) -> int:
         return self.data.shape[0]
 
     @property
-    def horizon(self) -> int:
+    def length(self) -> int:
+        """L: the rows of the trajectory (the current step plus the H planned ones)."""
         return self.data.shape[1]
 
     def get(self, name: str, elements: Sequence[str] | Sequence[int] | None = None) -> torch.Tensor:
-        """(B, H, w): field ``name`` (or the chosen elements of it)."""
+        """(B, L, w): field ``name`` (or the chosen elements of it)."""
         if elements is None:
             return self.data[..., self.layout.slice(name)]
         return self.data[..., self.layout.index(name, elements)]

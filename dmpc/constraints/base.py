@@ -10,7 +10,7 @@ from dmpc.errors import NonFiniteError
 
 
 class ConstraintSet(ABC):
-    """A closed convex set C of (B, H, D) trajectories with a projection onto it.
+    """A closed convex set C of (B, L, D) trajectories with a projection onto it.
 
     ``project`` returns the trajectory nearest in the Euclidean norm (exactly, or to the stated
     tolerance of a fast path); ``violation`` returns (B,), the largest amount by which any
@@ -22,7 +22,7 @@ class ConstraintSet(ABC):
 
     @abstractmethod
     def project(self, tau: torch.Tensor) -> torch.Tensor:
-        """(B, H, D) -> (B, H, D): Euclidean projection onto C. Differentiability not required."""
+        """(B, L, D) -> (B, L, D): Euclidean projection onto C. Differentiability not required."""
 
     @abstractmethod
     def violation(self, tau: torch.Tensor) -> torch.Tensor:

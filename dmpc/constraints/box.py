@@ -2,7 +2,7 @@
 
 ``low <= x_t <= high`` at each selected step t, per element (either bound may be left out), and,
 when ``rate`` is given, ``|x_t - x_{t-1}| <= rate`` per element for every pair of consecutive steps
-t-1, t that are *both* selected (all pairs t = 1..H-1 by default).
+t-1, t that are *both* selected (all pairs t = 1..L-1 by default).
 
 Projection (:meth:`Box.project`):
 
@@ -13,7 +13,7 @@ Projection (:meth:`Box.project`):
   using the already-projected ``x'_{t-1}``; a selected step whose predecessor is not selected is
   clamped to [low, high] only. The interval is never empty (``x'_{t-1}`` lies in [low, high]), so
   the result satisfies every limit, but it is *not* the Euclidean projection: it keeps early steps
-  as they are and moves later ones, and it costs H small clamps. Use the ``rate_limit`` set (or an
+  as they are and moves later ones, and it costs L small clamps. Use the ``rate_limit`` set (or an
   :class:`~dmpc.constraints.intersection.Intersection`, which treats a box's rate rows exactly) when
   the nearest trajectory matters.
 

@@ -2,7 +2,7 @@
 
 The problem is ``minimize ||D||_F^2 subject to <every member's constraints on Y + S D>``, where Y is
 a cvxpy Parameter holding the columns the members read, for the candidates and steps stacked as
-(b * H, k) rows (row ``i * H + t`` is step t of the i-th candidate solved), S is a scalar scale and
+(b * L, k) rows (row ``i * L + t`` is step t of the i-th candidate solved), S is a scalar scale and
 the projection is ``Y + S D``. With S = 1 for candidates well outside the set and S = their largest
 violation for those barely outside it (a boundary point nudged by the sampler), each is solved at
 the size of its own displacement rather than at the solvers' absolute tolerance: an interior-point
@@ -77,15 +77,15 @@ ATTEMPTS: tuple[Attempt, ...] = (
 
 @dataclass(frozen=True)
 class CvxGrid:
-    """How the stacked (B * H, k) variable maps to candidates, steps and layout columns."""
+    """How the stacked (B * L, k) variable maps to candidates, steps and layout columns."""
 
     batch: int
-    horizon: int
+    length: int
     cols: tuple[int, ...]  # layout column of each variable column
 
     def rows(self, steps: Sequence[int]) -> np.ndarray:
         """Row indices of ``steps`` for every candidate, candidate-major."""
-        return (np.arange(self.batch)[:, None] * self.horizon + np.asarray(steps)[None, :]).ravel()
+        return (np.arange(self.batch)[:, None] * self.length + np.asarray(steps)[None, :]).ravel()
 
     def take(self, Z: cp.Expression, steps: Sequence[int], cols: Sequence[int]) -> cp.Expression:
         """(B * len(steps), len(cols)): the given layout columns at the given steps."""
@@ -117,10 +117,10 @@ def union_columns(members: Sequence[CvxExpressible]) -> tuple[int, ...]:
 class CvxpyProjector:
     """Exact Euclidean projection onto the intersection of ``members`` (one stacked solve per call)."""
 
-    def __init__(self, members: Sequence[CvxExpressible], horizon: int, label: str,
+    def __init__(self, members: Sequence[CvxExpressible], length: int, label: str,
                  attempts: Sequence[Attempt] = ATTEMPTS) -> None:
         self.members = list(members)
-        self.horizon = horizon
+        self.length = length
         self.label = label
         self.attempts = tuple(attempts)
         self.cols = union_columns(self.members)
@@ -132,8 +132,8 @@ class CvxpyProjector:
         """(problem, Y, S, D) for ``batch`` candidates; one instance per solver keeps each one's compiled cache."""
         key = (batch, solver)
         if key not in self._problems:
-            grid = CvxGrid(batch, self.horizon, self.cols)
-            shape = (batch * self.horizon, len(self.cols))
+            grid = CvxGrid(batch, self.length, self.cols)
+            shape = (batch * self.length, len(self.cols))
             D = cp.Variable(shape)  # the displacement in units of the scale S
             Y = cp.Parameter(shape)
             S = cp.Parameter(nonneg=True)
@@ -145,12 +145,12 @@ class CvxpyProjector:
         return self._problems[key]
 
     def project(self, tau: torch.Tensor) -> torch.Tensor:
-        B, H, _ = tau.shape
+        B, L, _ = tau.shape
         cols = list(self.cols)
         tau = tau.detach()
         if not bool(torch.isfinite(tau).all()):
             raise NonFiniteError(f"{self.label}: cannot project a trajectory with NaN/inf entries")
-        y = tau[..., cols].to(torch.float64).cpu().numpy()  # (B, H, k)
+        y = tau[..., cols].to(torch.float64).cpu().numpy()  # (B, L, k)
         out = tau.clone()
         viol = torch.stack([m.violation(tau) for m in self.members], 0).amax(0)  # type: ignore[attr-defined]
         viol_np = viol.cpu().numpy()
@@ -169,7 +169,7 @@ class CvxpyProjector:
             size = min(B, 1 << int(np.ceil(np.log2(group.size))))
             rows = np.concatenate([group, np.full(size - group.size, group[0])])
             scale = min(1.0, float(viol_np[group].max()))
-            d = self._solve(size, y[rows].reshape(size * H, len(cols)), scale).reshape(size, H, len(cols))
+            d = self._solve(size, y[rows].reshape(size * L, len(cols)), scale).reshape(size, L, len(cols))
             d = d[:group.size]
             self.last_objective += float((d ** 2).sum())
             pos = torch.as_tensor(np.searchsorted(todo, group), device=tau.device)
@@ -202,14 +202,14 @@ class CvxpyProjector:
         raise DmpcError(f"{self.label}: cvxpy projection failed ({'; '.join(errors)})")
 
 
-def check_nonempty(members: Sequence[CvxExpressible], horizon: int, label: str,
+def check_nonempty(members: Sequence[CvxExpressible], length: int, label: str,
                    empty: str = "the constraint set is empty (no trajectory satisfies it)") -> None:
     """Raise DmpcError naming ``label`` when the members have no common trajectory (cvxpy feasibility)."""
     if not members:
         return
     cols = union_columns(members)
-    grid = CvxGrid(1, horizon, cols)
-    Z = cp.Variable((horizon, len(cols)))
+    grid = CvxGrid(1, length, cols)
+    Z = cp.Variable((length, len(cols)))
     cons = [c for m in members for c in m.cvxpy_constraints(Z, grid)]
     prob = cp.Problem(cp.Minimize(0), cons)
     try:

@@ -30,7 +30,7 @@ Method = Literal["fast", "cvxpy"]
 
 
 class ExpressibleSet(ConstraintSet):
-    """A convex set on some columns (and steps) of a (B, H, D) trajectory with two projection paths."""
+    """A convex set on some columns (and steps) of a (B, L, D) trajectory with two projection paths."""
 
     def __init__(self, sel: Selection, method: Method = "fast", settings: AdmmSettings | None = None) -> None:
         if method not in ("fast", "cvxpy"):
@@ -48,8 +48,9 @@ class ExpressibleSet(ConstraintSet):
         return self.sel.cols
 
     @property
-    def horizon(self) -> int:
-        return self.sel.horizon
+    def length(self) -> int:
+        """L: the rows of the trajectories the set was built for."""
+        return self.sel.length
 
     @property
     def dim(self) -> int:
@@ -66,14 +67,14 @@ class ExpressibleSet(ConstraintSet):
     # -- projection -----------------------------------------------------------------------------
     def fast_projector(self) -> FastProjector:
         if self._fast is None:
-            self._fast = FastProjector(self.blocks(), self.horizon, self.dim, self.settings)
+            self._fast = FastProjector(self.blocks(), self.length, self.dim, self.settings)
         return self._fast
 
     def cvxpy_projector(self) -> CvxpyProjector:
         if self._cvx is None:
             from dmpc.constraints.cvx_projection import CvxpyProjector
 
-            self._cvx = CvxpyProjector([self], self.horizon, self.name)
+            self._cvx = CvxpyProjector([self], self.length, self.name)
         return self._cvx
 
     def project(self, tau: torch.Tensor) -> torch.Tensor:
@@ -102,7 +103,7 @@ class ExpressibleSet(ConstraintSet):
     def check_feasible(self) -> None:
         from dmpc.constraints.cvx_projection import check_nonempty
 
-        check_nonempty([self], self.horizon, self.name)
+        check_nonempty([self], self.length, self.name)
 
     # -- helpers for subclasses -----------------------------------------------------------------
     def _index(self) -> tuple[slice | list[int], slice | list[int] | None]:
@@ -111,7 +112,7 @@ class ExpressibleSet(ConstraintSet):
         cached = getattr(self, "_index_cache", None)
         if cached is None:
             cols, steps = list(self.sel.cols), list(self.sel.steps)
-            cached = (_as_slice(cols), None if len(steps) == self.horizon else _as_slice(steps))
+            cached = (_as_slice(cols), None if len(steps) == self.length else _as_slice(steps))
             self._index_cache = cached
         return cached
 

@@ -230,11 +230,11 @@ def _components(A: sp.csr_matrix, gid: np.ndarray, n_vars: int) -> tuple[np.ndar
 
 
 class FastProjector:
-    """Euclidean projection onto the intersection of the given row blocks, for (B, H, D) tensors."""
+    """Euclidean projection onto the intersection of the given row blocks, for (B, L, D) tensors."""
 
-    def __init__(self, blocks: Sequence[RowBlock], horizon: int, dim: int,
+    def __init__(self, blocks: Sequence[RowBlock], length: int, dim: int,
                  settings: AdmmSettings | None = None, *, structured: bool = True) -> None:
-        self.horizon = horizon
+        self.length = length
         self.dim = dim
         self.settings = settings or AdmmSettings()
         self.structured = structured  # False: every stack through the ADMM (the old fast path, for benchmarks)
@@ -287,9 +287,9 @@ class FastProjector:
 
     # -- projection -----------------------------------------------------------------------------
     def project(self, tau: torch.Tensor) -> torch.Tensor:
-        """(B, H, D) -> (B, H, D) in tau's dtype and device (computed in float64). The input must be finite."""
+        """(B, L, D) -> (B, L, D) in tau's dtype and device (computed in float64). The input must be finite."""
         B = tau.shape[0]
-        flat = tau.detach().reshape(B, self.horizon * self.dim)
+        flat = tau.detach().reshape(B, self.length * self.dim)
         out = flat.to(torch.float64, copy=True)
         for g in self.groups:
             idx = g.tensor("entries", tau.device)

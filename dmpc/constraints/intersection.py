@@ -58,10 +58,11 @@ class Intersection(ConstraintSet):
         if method == "cvxpy" and self.others:
             raise DmpcError(f"{self.name}: method 'cvxpy' needs every member to be a built-in convex set; "
                             f"'{self.others[0].name}' is not")
-        shapes = {(s.horizon, s.dim) for s in self.members}
+        shapes = {(s.length, s.dim) for s in self.members}
         if len(shapes) > 1:
-            raise DmpcError(f"{self.name}: members were built for different horizons or layouts: {sorted(shapes)}")
-        self.horizon, self.dim = shapes.pop() if shapes else (0, 0)
+            raise DmpcError(f"{self.name}: members were built for different trajectory lengths or layouts: "
+                            f"{sorted(shapes)}")
+        self.length, self.dim = shapes.pop() if shapes else (0, 0)
         self.method: Literal["fast", "cvxpy"] = method
         self.settings = settings or AdmmSettings()
         self.dykstra_iters = dykstra_iters
@@ -75,7 +76,7 @@ class Intersection(ConstraintSet):
         """The joint ADMM over every built-in member's rows."""
         if self._fast is None:
             blocks = [b for s in self.members for b in s.blocks()]
-            self._fast = FastProjector(blocks, self.horizon, self.dim, self.settings)
+            self._fast = FastProjector(blocks, self.length, self.dim, self.settings)
         return self._fast
 
     def cvxpy_projector(self) -> CvxpyProjector:
@@ -85,7 +86,7 @@ class Intersection(ConstraintSet):
         if self._cvx is None:
             from dmpc.constraints.cvx_projection import CvxpyProjector
 
-            self._cvx = CvxpyProjector(self.members, self.horizon, self.name)
+            self._cvx = CvxpyProjector(self.members, self.length, self.name)
         return self._cvx
 
     def project(self, tau: torch.Tensor) -> torch.Tensor:
@@ -132,7 +133,7 @@ class Intersection(ConstraintSet):
         if len(self.members) >= 2:
             from dmpc.constraints.cvx_projection import check_nonempty
 
-            check_nonempty(self.members, self.horizon, self.name,
+            check_nonempty(self.members, self.length, self.name,
                            empty="the sets are each feasible but have no trajectory in common")
 
     def _check(self, tau: torch.Tensor) -> None:

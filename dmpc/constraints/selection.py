@@ -2,7 +2,7 @@
 
 Every built-in constraint names a field (``"q"``), optionally some of its elements
 (``["RL_calf", "RR_calf"]``) and optionally the time steps it applies to. :func:`select` turns
-those names into column indices of the (B, H, D) trajectory and checks them at build time;
+those names into column indices of the (B, L, D) trajectory and checks them at build time;
 :meth:`Selection.per_element` turns a scalar-or-list parameter into one value per element.
 Errors are :class:`DmpcError` messages that start with the constraint's label, e.g.
 ``box 'q': low > high at element RL_calf``.
@@ -22,13 +22,13 @@ from dmpc.registry import BuildContext
 
 @dataclass(frozen=True)
 class Selection:
-    """Columns and time steps of a (B, H, D) trajectory that one constraint reads."""
+    """Columns and time steps of a (B, L, D) trajectory that one constraint reads."""
 
     label: str  # "<kind> '<field>'", the prefix of every message about this constraint
     cols: tuple[int, ...]  # columns of the per-step vector, in the order the elements were given
     names: tuple[str, ...]  # the elements' names (or positions), for messages
-    steps: tuple[int, ...]  # sorted, distinct time steps in [0, horizon)
-    horizon: int  # H
+    steps: tuple[int, ...]  # sorted, distinct time steps in [0, length)
+    length: int  # L, the rows of a trajectory (planner.horizon + 1)
     dim: int  # D
 
     @property
@@ -60,9 +60,9 @@ class Selection:
             raise self.fail(f"{param} must be finite numbers, got {arr[bad][0]}")
 
     def check_tau(self, tau: torch.Tensor) -> None:
-        """A programming error (not a user one) when the tensor does not fit the layout and horizon."""
-        if tau.ndim != 3 or tau.shape[1] != self.horizon or tau.shape[2] != self.dim:
-            raise ValueError(f"{self.label}: expected a (B, {self.horizon}, {self.dim}) trajectory, "
+        """A programming error (not a user one) when the tensor does not fit the layout and length."""
+        if tau.ndim != 3 or tau.shape[1] != self.length or tau.shape[2] != self.dim:
+            raise ValueError(f"{self.label}: expected a (B, {self.length}, {self.dim}) trajectory, "
                              f"got {tuple(tau.shape)}")
 
 
@@ -71,15 +71,15 @@ def select(ctx: BuildContext, kind: str, field: str, elements: Sequence[str | in
     """Resolve ``field``/``elements``/``steps`` for a constraint of ``kind``; DmpcError on bad names.
 
     ``steps`` may hold negative entries counted from the end (-1 is the last step); None means
-    ``first_step .. H-1``, except that on a *state* field it starts at ``first_step + 1``: step 0
+    ``first_step .. L-1``, except that on a *state* field it starts at ``first_step + 1``: step 0
     holds the measured current state, which the sampler re-imposes after every projection, so a
     limit there could neither be met nor changed by planning (give ``steps`` to include it anyway).
     """
     label = f"{kind} '{field}'"
     layout = ctx.layout
-    horizon = int(ctx.length)
-    if horizon < 1:
-        raise DmpcError(f"{label}: the horizon must be at least 1, got {horizon}")
+    length = int(ctx.length)
+    if length < 1:
+        raise DmpcError(f"{label}: trajectories must have at least 1 row, got {length}")
     try:
         cols = layout.index(field, None if elements is None else list(elements))
         fdef = layout.field(field)
@@ -92,23 +92,23 @@ def select(ctx: BuildContext, kind: str, field: str, elements: Sequence[str | in
     offset = layout.slice(field).start
     names = tuple(fdef.elements[c - offset] if fdef.elements is not None else str(c - offset) for c in cols)
     if steps is None:
-        start = first_step + 1 if fdef.kind == "state" and horizon > first_step + 1 else first_step
-        resolved = list(range(start, horizon))
+        start = first_step + 1 if fdef.kind == "state" and length > first_step + 1 else first_step
+        resolved = list(range(start, length))
     else:
         if len(steps) == 0:
             raise DmpcError(f"{label}: steps is empty; leave it out to apply the constraint at every step")
         resolved = []
         for s in steps:
-            t = int(s) + horizon if s < 0 else int(s)
-            if not first_step <= t < horizon:
-                lo = first_step - horizon
-                raise DmpcError(f"{label}: steps entry {s} is out of range for horizon {horizon} "
-                                f"(valid: {first_step}..{horizon - 1}, or {lo}..-1 from the end)")
+            t = int(s) + length if s < 0 else int(s)
+            if not first_step <= t < length:
+                lo = first_step - length
+                raise DmpcError(f"{label}: steps entry {s} is out of range for trajectories of {length} rows "
+                                f"(valid: {first_step}..{length - 1}, or {lo}..-1 from the end)")
             resolved.append(t)
         if len(set(resolved)) != len(resolved):
             raise DmpcError(f"{label}: steps lists a time step twice")
     return Selection(label=label, cols=tuple(cols), names=names, steps=tuple(sorted(resolved)),
-                     horizon=horizon, dim=int(layout.dim))
+                     length=length, dim=int(layout.dim))
 
 
 def check_matrix(sel: Selection, A: Sequence[Sequence[float]], b: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,7 @@ Such a term is a class registered with ``@register_reward("name")``::
             self.target = Constant(per_element(target, self.x.width, term="my_term_l2", param="target"))
 
         def __call__(self, traj: Trajectory) -> torch.Tensor:
-            x = self.x.read(traj)                      # (B, H, w)
+            x = self.x.read(traj)                      # (B, L, w)
             return -((x - self.target.like(x)) ** 2).sum(-1).mean(-1)
 
 Everything that can be wrong with the parameters (unknown field, unknown element, a list whose
@@ -69,7 +69,7 @@ class Columns:
         self._index: dict[torch.device, torch.Tensor] = {}
 
     def read(self, traj: Trajectory) -> torch.Tensor:
-        """(B, H, width): the selected columns of ``traj`` (a view when they are contiguous)."""
+        """(B, L, width): the selected columns of ``traj`` (a view when they are contiguous)."""
         if traj.layout is not self.layout and traj.layout != self.layout:
             # A trajectory with another layout: resolve by name again (raises DmpcError if missing).
             return traj.get(self.field, self.elements)

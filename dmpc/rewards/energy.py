@@ -76,7 +76,7 @@ class MechPowerL1:
             self.limit = Constant(lim)
 
     def torques(self, traj: Trajectory) -> torch.Tensor:
-        """(B, H, n): the joint torques used by the term (read or PD-modeled)."""
+        """(B, L, n): the joint torques used by the term (read or PD-modeled)."""
         if self.torque is not None:
             return self.torque.read(traj)
         assert self.q is not None and self.action is not None

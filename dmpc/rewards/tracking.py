@@ -67,8 +67,8 @@ class VelocityTrackingExp:
                                 f"got {self.cmd.width}")
 
     def __call__(self, traj: Trajectory) -> torch.Tensor:
-        v = self.v.read(traj)  # (B, H, 2)
-        wz = self.w.read(traj)[..., 0]  # (B, H)
+        v = self.v.read(traj)  # (B, L, 2)
+        wz = self.w.read(traj)[..., 0]  # (B, L)
         if self.cmd is not None:
             c = self.cmd.read(traj)
         else:
