@@ -4,7 +4,8 @@ The folder written by ``dmpc train-reward`` holds ``reward_model.safetensors`` (
 ``normalizer.offset``, ``normalizer.scale``, ``label.mean``, ``label.std``) and ``reward_model.json``
 (format ``dmpc-reward-model``: the network spec, layout, H, dt, label, normalizers, scheduler, held-out
 error, training config, dataset path + sha256, the weights' sha256). Both are written atomically
-(weights first).
+(weights first). Format version 2; version 1 (the shipped reward models) names the net's L ``horizon``
+in its spec instead of ``length`` and is read as well.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from dmpc.layout import Layout
 from dmpc.models.reward_net import RewardModel, RewardNet
 
 FORMAT = "dmpc-reward-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the net's spec says length (L), 1 said horizon (see dmpc.io.checkpoint)
 FILE_STEM = "reward_model"
 #: Where the shipped reward models live; a term's ``checkpoint: NAME`` falls back to ``SHIPPED_DIR / NAME``.
 SHIPPED_DIR = REWARD_MODELS
@@ -121,8 +122,8 @@ def save_reward_model(path: str | Path, model: RewardModel, layout: Layout,
     """
     p = Path(path)
     paths = checkpoint_paths(p / FILE_STEM if (p.is_dir() or not p.suffix) else p)
-    if model.horizon != horizon + 1 or model.dim != layout.dim:
-        raise DmpcError(f"save_reward_model: the net reads {model.horizon} x {model.dim}, the layout and horizon "
+    if model.length != horizon + 1 or model.dim != layout.dim:
+        raise DmpcError(f"save_reward_model: the net reads {model.length} x {model.dim}, the layout and horizon "
                         f"say {horizon + 1} x {layout.dim}")
     tensors = state_tensors(model.net, "model")
     tensors.update({f"normalizer.{k}": v for k, v in model.normalizer.to_tensors().items()})
