@@ -447,23 +447,22 @@ def main(argv: list[str] | None = None) -> int:
     except DmpcError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    head = (f"{'cfg':<4}{'path':<7}{'setting':<30}{'plans':>6}{'cold':>6}{'steps':>7}{'p50 ms':>9}{'p99 ms':>9}"
-            f"{'mean':>8}"
-            f"{'cold p50':>10}{'warm p50':>10}{'warm p99':>10}{'max Hz':>8}{'fwd ms':>8}{'fwd/floor':>10}"
-            f"{'plan/model':>11}")
+    columns: list[tuple[str, str, Callable[[dict[str, Any]], str]]] = [  # (title, width, cell)
+        ("cfg", "<4", lambda r: r["config"]), ("path", "<7", lambda r: r["path"]),
+        ("setting", "<30", lambda r: r["what"]), ("plans", ">6", lambda r: str(r["plans"])),
+        ("cold", ">6", lambda r: str(r["cold"])), ("steps", ">7", lambda r: f"{r['steps']:.1f}"),
+        ("p50 ms", ">9", lambda r: fmt(r["p50"])), ("p99 ms", ">9", lambda r: fmt(r["p99"])),
+        ("mean", ">8", lambda r: fmt(r["mean"])), ("cold p50", ">10", lambda r: fmt(r["cold_p50"])),
+        ("warm p50", ">10", lambda r: fmt(r["warm_p50"])), ("warm p99", ">10", lambda r: fmt(r["warm_p99"])),
+        ("max Hz", ">8", lambda r: fmt(r["max_hz"], ".0f")), ("fwd ms", ">8", lambda r: f"{r['fwd']:.2f}"),
+        ("fwd/floor", ">10", lambda r: f"{r['fwd'] / r['floor']:.2f}"),
+        ("plan/model", ">11", lambda r: f"{r['warm_plan_model'] if r['cold'] < r['plans'] else r['plan_model']:.2f}"),
+    ]
     if args.mode == "realtime":
-        head += f"{'misses':>8}{'stale':>7}"
-    print(head)
+        columns += [("misses", ">8", lambda r: str(r["misses"])), ("stale", ">7", lambda r: str(r["stale"]))]
+    print("".join(f"{title:{width}}" for title, width, _ in columns))
     for r in rows:
-        line = (f"{r['config']:<4}{r['path']:<7}{r['what']:<30}{r['plans']:>6}{r['cold']:>6}{r['steps']:>7.1f}"
-                f"{fmt(r['p50']):>9}"
-                f"{fmt(r['p99']):>9}{fmt(r['mean']):>8}{fmt(r['cold_p50']):>10}{fmt(r['warm_p50']):>10}"
-                f"{fmt(r['warm_p99']):>10}"
-                f"{fmt(r['max_hz'], '.0f'):>8}{r['fwd']:>8.2f}{r['fwd'] / r['floor']:>10.2f}"
-                f"{r['warm_plan_model'] if (r['cold'] < r['plans']) else r['plan_model']:>11.2f}")
-        if args.mode == "realtime":
-            line += f"{r['misses']:>8}{r['stale']:>7}"
-        print(line)
+        print("".join(f"{cell(r):{width}}" for _, width, cell in columns))
         if r["non_finite"]:
             print(f"    config {r['config']}: {r['non_finite']} non-finite plan(s)")
     if len(args.compile) > 1:

@@ -23,7 +23,7 @@ the exact path's accuracy.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
 import torch
@@ -170,15 +170,20 @@ class RateLimit(ExpressibleSet):
 
 # -- builders ------------------------------------------------------------------------------------
 Elements = list[str | int] | None
+_L = TypeVar("_L", "Polytope", "AffineEq")
+
+
+def _linear(cls: type[_L], sel: Selection, A: list[list[float]], b: list[float], method: Method) -> _L:
+    """A set of linear rows (A, b) on a selection, the matrix checked against it."""
+    A_arr, b_arr = check_matrix(sel, A, b)
+    return cls(sel, A_arr, b_arr, method)
 
 
 @register_constraint("polytope")
 def polytope(ctx: BuildContext, *, field: str, A: list[list[float]], b: list[float], elements: Elements = None,
              steps: list[int] | None = None, method: Literal["fast", "cvxpy"] = "fast") -> Polytope:
     """Linear inequalities A x <= b on the selected elements of a field, at each selected step."""
-    sel = select(ctx, "polytope", field, elements, steps)
-    A_arr, b_arr = check_matrix(sel, A, b)
-    return Polytope(sel, A_arr, b_arr, method)
+    return _linear(Polytope, select(ctx, "polytope", field, elements, steps), A, b, method)
 
 
 @register_constraint("norm_ball")
@@ -200,9 +205,7 @@ def norm_ball(ctx: BuildContext, *, field: str, radius: float, center: float | l
 def affine_eq(ctx: BuildContext, *, field: str, A: list[list[float]], b: list[float], elements: Elements = None,
               steps: list[int] | None = None, method: Literal["fast", "cvxpy"] = "fast") -> AffineEq:
     """Linear equalities A x = b on the selected elements of a field, at each selected step."""
-    sel = select(ctx, "affine_eq", field, elements, steps)
-    A_arr, b_arr = check_matrix(sel, A, b)
-    return AffineEq(sel, A_arr, b_arr, method)
+    return _linear(AffineEq, select(ctx, "affine_eq", field, elements, steps), A, b, method)
 
 
 @register_constraint("rate_limit")
