@@ -11,7 +11,10 @@
 #   bash scripts/reproduce_checkpoint.sh policy      # dmpc/assets/go2_walk_policy: the Diffusion Policy baseline
 #                                                #   (Table I's first column) on the same demonstrations
 # The shipped priors come out bit-identical at commit 9741904 (before the privileged demonstrator and
-# the paper's friction semantics); later commits collect the new demonstrator's data.
+# the paper's friction semantics); later commits collect the new demonstrator's data: `default` then
+# trains a prior that walks with other numbers (walk E_v 22.4 %, 107.6 J/m), while `finetuned`
+# collapses in its second iteration (docs/neural-rewards-and-finetuning.md, Limits). For the shipped
+# files, run this script from a checkout of 9741904.
 # Pass STEPS=... to train longer. A killed run continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
