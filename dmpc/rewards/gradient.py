@@ -14,8 +14,8 @@ Two paths, the same numbers:
     autograd  one reward evaluation and one ``torch.autograd.grad`` per part, every call
     trace     the reward's forward and backward recorded once (``make_fx`` of ``torch.func.vjp``,
               then ``torch.jit.trace``) and replayed: no Python and no autograd engine between the
-              ~60 operators. On the Go2 walk reward at B = 16 on one CPU thread 0.08-0.11 ms against
-              0.27-0.29 ms, for six gradients per warm plan (``python benchmarks/bench_reward_gradient.py``)
+              ~60 operators. On the Go2 walk reward at B = 16 on one CPU thread 0.12 ms against
+              0.33 ms (0.37x), for six gradients per warm plan (``python benchmarks/bench_reward_gradient.py``)
 
 A graph is recorded per (reward, batch size, dtype, device, weights): a weight schedule records one per
 distinct set of weights. Its first ``CHECKED_CALLS`` calls also run autograd and must agree within
