@@ -23,9 +23,9 @@ import argparse
 import statistics
 import sys
 import time
-from typing import Any
 
 import torch
+from timing import timed_ms
 
 from dmpc.diffusion.compiled import CHECKED_CALLS, COMPILE_MODES, CompiledDenoiser, compiled_denoiser
 from dmpc.io.checkpoint import load_checkpoint
@@ -78,13 +78,7 @@ def main(argv: list[str] | None = None) -> int:
                     f(x, k)
             for _ in range(max(20, args.repeats // batch)):
                 for name, f in paths.items():
-                    if device.type == "cuda":
-                        torch.cuda.synchronize(device)
-                    t = time.perf_counter()
-                    f(x, k)
-                    if device.type == "cuda":
-                        torch.cuda.synchronize(device)
-                    times[name].append((time.perf_counter() - t) * 1e3)
+                    times[name].append(timed_ms(f, x, k, device=device))
         eager = statistics.median(times["eager"])
         for name, ts in times.items():
             ms = statistics.median(ts)
@@ -124,21 +118,13 @@ def time_plans(args: argparse.Namespace, model: torch.nn.Module, paths: dict[str
     x1, k1 = xb[:1].clone(), kb[:1].clone()
     times: dict[str, dict[str, list[float]]] = {n: {"plan": [], "fb": [], "f1": []} for n in samplers}
 
-    def timed(fn: Any, *a: Any, **kw: Any) -> float:
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        t = time.perf_counter()
-        fn(*a, **kw)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        return (time.perf_counter() - t) * 1e3
-
     for i in range(args.plans + 5):
         for name, sampler in samplers.items():
-            t_plan = timed(sampler.plan, s0, warm_start=warm, skip_steps=p.cache_skip, generator=gen, warm_rows=rows)
+            t_plan = timed_ms(sampler.plan, s0, device=device, warm_start=warm, skip_steps=p.cache_skip,
+                              generator=gen, warm_rows=rows)
             with torch.no_grad():
-                t_fb = timed(paths[name], xb, kb)
-                t_f1 = timed(paths[name], x1, k1)
+                t_fb = timed_ms(paths[name], xb, kb, device=device)
+                t_f1 = timed_ms(paths[name], x1, k1, device=device)
             if i >= 5:
                 for key, v in (("plan", t_plan), ("fb", t_fb), ("f1", t_f1)):
                     times[name][key].append(v)

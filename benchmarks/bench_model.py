@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from timing import timed_ms
 
 from dmpc.device import resolve_device
 from dmpc.diffusion import DDPMScheduler, DenoiserWrapper, Normalizer
@@ -44,14 +45,9 @@ def latency(model: torch.nn.Module, batch: int, length: int, dim: int, device: t
     times: list[float] = []
     with torch.inference_mode():
         for i in range(warmup + repeats):
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            t = time.perf_counter()
-            model(x, k)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
+            ms = timed_ms(model, x, k, device=device)
             if i >= warmup:
-                times.append((time.perf_counter() - t) * 1e3)
+                times.append(ms)
     times.sort()
     return statistics.median(times), times[max(0, len(times) // 10 - 1)]
 
