@@ -381,3 +381,38 @@ def test_go2_push_and_schedule_reach_the_env(tmp_path: Path) -> None:
         jump = np.linalg.norm(v[step + 1] - v[step])
         typical = np.median(np.linalg.norm(np.diff(v, axis=0), axis=1))
         assert jump > 0.4 and jump > 5 * typical
+
+
+def test_go2_privileged_fraction_decides_what_the_demonstrator_reads(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    import dmpc.robots.go2.demonstrator as D
+
+    recipe = Go2Recipe()
+    base = dict(out="x.h5", episodes=200, seconds=10.0, seed=3, randomize=1.0)
+    full = [recipe.spec(CollectOptions.build(**base), i) for i in range(200)]
+    assert all("privileged" not in s for s in full)  # the default draws nothing: older specs are unchanged
+    half = [recipe.spec(CollectOptions.build(**base, privileged=0.5), i) for i in range(200)]
+    assert 0.35 < sum(s["privileged"] for s in half) / 200 < 0.65
+    assert [{k: v for k, v in s.items() if k != "privileged"} for s in half] == full  # drawn last, nothing shifts
+    with pytest.raises(DmpcError, match="privileged"):
+        CollectOptions.build(out="x.h5", episodes=1, privileged=1.5)
+
+    seen: list[set[str]] = []
+    act = D.Demonstrator.act
+
+    def spy(self: D.Demonstrator, obs: Any, info: dict[str, Any]) -> Any:
+        seen.append(set(info))
+        return act(self, obs, info)
+
+    monkeypatch.setattr(D.Demonstrator, "act", spy)
+    for frac, path in ((1.0, tmp_path / "priv.h5"), (0.0, tmp_path / "nominal.h5")):
+        seen.clear()
+        collect(path, 1, seconds=0.2, workers=1, seed=0, randomize=1.0, privileged=frac, progress=False)
+        keys = set().union(*seen)
+        privileged_keys = set(D.PRIVILEGED_KEYS)
+        assert (keys >= privileged_keys) if frac == 1.0 else not (keys & privileged_keys), keys
+        assert keys >= {"base_lin_vel", "base_height"}
+        assert Dataset(path).episode(0)["params"]["privileged"] is (frac == 1.0)
+    # the unprivileged demonstrator really drives the nominal robot from the delayed observation
+    info = {"domain": {"added_mass": 2.0}, "state": np.zeros(48), "foot_contact": np.ones(4, bool), "base_height": 0.3}
+    assert D.unprivileged(info) == {"base_height": 0.3}

@@ -42,7 +42,8 @@ Privileged inputs (a teacher may know what the env randomized)
   stance foot that has not touched down yet (a late touchdown, a leg left short by the randomized
   initial pose) reaches further down at 0.4 m/s, up to 8 cm (the extension fades once it has touched).
 
-Without those keys (a plain gymnasium info) it drives the nominal robot from the observation.
+Without those keys (a plain gymnasium info, or :func:`unprivileged` of one) it drives the nominal
+robot from the observation.
 
 Diversity knobs (``reset(..., base_height=, step_height=, gait_freq=, duty=, stance_width=,
 foot_x_offset=, action_noise=)``) let a data collector vary the gait per episode;
@@ -186,6 +187,18 @@ def make_params(**params: Any) -> DemoParams:
         if not (ok and lo <= float(val) <= hi):
             raise DmpcError(f"demonstrator.{key}: {val!r} is outside the accepted range [{lo}, {hi}]")
     return DemoParams(**{**asdict(DemoParams()), **{k: float(v) for k, v in params.items()}})
+
+
+PRIVILEGED_KEYS: tuple[str, ...] = ("domain", "state", "foot_contact")
+
+
+def unprivileged(info: dict[str, Any]) -> dict[str, Any]:
+    """``info`` without the keys that tell the demonstrator what the env randomized (:data:`PRIVILEGED_KEYS`).
+
+    Fed this, the demonstrator drives the nominal robot from the latency-delayed observation, as a
+    controller that knows nothing of the episode's mass, CoM, friction or motor strength would.
+    """
+    return {k: v for k, v in info.items() if k not in PRIVILEGED_KEYS}
 
 
 def check_command(command: np.ndarray) -> np.ndarray:

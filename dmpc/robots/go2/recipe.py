@@ -58,6 +58,9 @@ class Go2CollectOptions(Settings):
     push_fraction: float = pydantic.Field(0.2, description="episodes with 1-2 pushes (recovery data)")
     push_speed: Range = pydantic.Field((0.3, 0.8), description="push velocity kick range, m/s")
     randomize: float = pydantic.Field(0.0, description="episodes with domain randomization (0 off, 1 all)")
+    privileged: float = pydantic.Field(
+        1.0, description="episodes whose demonstrator knows what was randomized (mass, CoM, friction, strength, "
+                         "undelayed state); the others drive the nominal robot from the delayed observation")
 
     @pydantic.field_validator(
         "vx", "vy", "yaw", "segment_seconds", "base_height", "step_height", "gait_freq", "action_noise", "push_speed"
@@ -71,7 +74,7 @@ class Go2CollectOptions(Settings):
             raise ValueError(f"inverted range [{lo}, {hi}]: low must not exceed high")
         return (lo, hi)
 
-    @pydantic.field_validator("schedule_fraction", "stand_fraction", "push_fraction", "randomize")
+    @pydantic.field_validator("schedule_fraction", "stand_fraction", "push_fraction", "randomize", "privileged")
     @classmethod
     def _fraction(cls, value: float) -> float:
         if not 0.0 <= value <= 1.0:
@@ -94,8 +97,13 @@ class Go2Recipe:
     base height, step height, gait frequency and action noise uniform in their ranges;
     ``push_fraction`` of the episodes get 1-2 pushes (world-frame kick of ``push_speed`` m/s, random
     direction, at random times); ``randomize`` of them sample the env's domain randomization (mass,
-    CoM, friction, motor strength, latency, initial joints). The env's randomization sample and the
-    demonstrator parameters are stored in each episode's ``params``.
+    CoM, friction, motor strength, latency, initial joints). ``privileged`` of the episodes give the
+    demonstrator what the env randomized (its ``info`` keys ``domain``, ``state``, ``foot_contact``);
+    the others hide them (:func:`~dmpc.robots.go2.demonstrator.unprivileged`), so under
+    randomization it walks, tilts and falls as a nominal controller does: replay data for finetuning
+    that covers the states a randomized planner meets (docs/neural-rewards-and-finetuning.md). The
+    env's randomization sample, the demonstrator parameters and ``privileged`` are stored in each
+    episode's ``params``.
     """
 
     name = "go2"
@@ -187,6 +195,8 @@ class Go2Recipe:
                     "direction": [round(math.cos(ang), 4), round(math.sin(ang), 4)], "frame": "world"}
         spec["push"] = push
         spec["randomize"] = bool(rng.uniform() < opts.randomize)
+        if opts.privileged < 1.0:  # drawn only then, so the specs of earlier datasets are unchanged
+            spec["privileged"] = bool(rng.uniform() < opts.privileged)
         return spec
 
     def _env(self, config: dict[str, Any]) -> Any:
@@ -213,15 +223,16 @@ class Go2Recipe:
         demo = D.Demonstrator(env.config)
         demo_params = demo.reset(spec["demo_seed"], **spec["demo"])
         domain: dict[str, Any] = {}
+        privileged = bool(spec.get("privileged", True))
 
         def policy(obs: Any, info: dict[str, Any]) -> Any:
             if not domain:
                 domain.update(info.get("domain", {}))
-            return demo.act(obs, info)
+            return demo.act(obs, info if privileged else D.unprivileged(info))
 
         def params() -> dict[str, Any]:
             return {"domain": to_jsonable(domain), "demonstrator": asdict(demo_params),
-                    "randomized": bool(spec["randomize"])}
+                    "randomized": bool(spec["randomize"]), "privileged": privileged}
 
         return DemoEpisode(env=env, policy=policy, steps=int(round(opts.seconds / env.config.control_dt)),
                            seed=spec["env_seed"], reset_options=reset_options, params=params)
