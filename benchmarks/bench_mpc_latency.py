@@ -338,11 +338,16 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace, gemm: float)
     }
 
 
-PROFILE_LABELS = ("plan", "model.forward", "reward", "projection", "prior_tail")
+PROFILE_LABELS = ("plan", "model.forward", "reward", "guidance_gradient", "projection", "prior_tail")
 
 
 def label_callables(sampler: Any) -> None:
-    """Wrap the sampler's model, reward, projection and prior tail in ``record_function`` labels (profiling only)."""
+    """Wrap the sampler's model, reward, projection and prior tail in ``record_function`` labels (profiling only).
+
+    The reward itself is left unwrapped, so its guidance gradient is recorded as in a plain run (a
+    record_function inside the recording would stop it); ``reward`` labels the scored evaluations
+    (ranking) and ``guidance_gradient`` every gradient the guidance takes (recorded or autograd).
+    """
     rf = torch.profiler.record_function
 
     def labelled(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -353,7 +358,8 @@ def label_callables(sampler: Any) -> None:
 
     model = sampler.wrapper.model
     model.forward = labelled("model.forward", model.forward)
-    sampler.reward = labelled("reward", sampler.reward)
+    sampler._evaluate = labelled("reward", sampler._evaluate)
+    sampler.reward_gradient = labelled("guidance_gradient", sampler.reward_gradient)
     sampler.plan = labelled("plan", sampler.plan)
     sampler.prior_tail = labelled("prior_tail", sampler.prior_tail)
     if sampler.constraints is not None:
@@ -373,7 +379,7 @@ def print_profile(prof: Any, cfg: Config, rows: int, plans: int) -> None:
             if e is not None:
                 print(f"{name:<16}{e.count:>7}{e.cpu_time_total / 1e3 / plan.count:>13.3f}"
                       f"{e.cpu_time_total / total:>15.1%}")
-        print("(reward includes the guidance gradient's forward; its backward shows as autograd ops below)")
+        print("(reward: the scored evaluations (ranking); guidance_gradient: every gradient guidance takes)")
     ops = sorted((e for e in events if e.key not in PROFILE_LABELS), key=lambda e: -e.self_cpu_time_total)
     self_total = sum(e.self_cpu_time_total for e in events)
     n = max(1, plan.count if plan is not None else plans)
