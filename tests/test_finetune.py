@@ -106,6 +106,29 @@ def test_realized_returns_hand_computed() -> None:
     assert ws.gather(torch.tensor([3])).shape == (1, 2, LAYOUT.dim)
 
 
+def test_command_advantage_hand_computed() -> None:
+    """Each window's return minus the mean return of its command cell; top-K then keeps every command."""
+    from dmpc.io.windows import WindowSet
+
+    rows = torch.zeros((6, LAYOUT.dim))
+    rows[:, 6] = torch.tensor([1.0, 0.9, 0.8, -0.8, -0.8, -0.7])  # command vx: three forward, three backward
+    rows[:, 8] = torch.tensor([0.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # yaw: one backward window also turns
+    returns = torch.tensor([1.6, 1.4, 1.5, 0.3, 0.1, 0.5])
+    ws = WindowSet(rows, torch.arange(6), 1, returns=returns)
+    adv = ft.command_advantage(ws, LAYOUT, 2)
+    # cells (2 bins per component over [min, max]): vx forward / backward; yaw 0 / 1; vy constant
+    assert adv.returns.tolist() == pytest.approx([0.1, -0.1, 0.0, -0.1, 0.0, 0.1], abs=1e-6)
+    assert adv.rows is ws.rows and adv.starts is ws.starts and ws.returns is returns  # nothing else changes
+    # absolute returns: the top 3 are the forward windows; advantages keep the best of each command
+    assert set(torch.topk(returns, 3).indices.tolist()) == {0, 1, 2}
+    kept = reward_weights(adv.returns, 1.0, 3).nonzero().flatten().tolist()
+    assert {0, 5} <= set(kept)
+    assert ft.command_advantage(ws, LAYOUT, 1).returns.tolist() == pytest.approx((returns - returns.mean()).tolist(),
+                                                                              abs=1e-6)
+    with pytest.raises(DmpcError, match="no 'command' field"):
+        ft.command_advantage(ws, Layout((Field("x", 2), Field("a", 1, "action"))), 2)
+
+
 def test_replay_buffer_keeps_the_newest_windows() -> None:
     buf = ReplayBuffer(length=3, stride=1, capacity=10, dim=2)
     for it in range(4):
@@ -296,3 +319,28 @@ def test_several_datasets_share_the_dataset_part_of_each_minibatch(prior: Path, 
     assert meta["training"]["dataset"]["path"] == "a.h5, b.h5"
     with pytest.raises(DmpcError, match="dataset: an empty list"):
         _cfg(prior, tmp_path / "none", dataset=[], mix_ratio=0.5)
+
+
+def test_command_bins_weigh_each_pool_by_its_advantage(prior: Path, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """With command_bins the buffer and dataset windows reach training with per-cell mean 0 returns."""
+    pools: list[ft.WindowSet] = []
+    real_train = ft._Finetune._train
+
+    def spy(self: Any, windows: ft.WindowSet, view: Any) -> Any:
+        pools.extend([windows, *self.data])
+        return real_train(self, windows, view)
+
+    monkeypatch.setattr(ft._Finetune, "_train", spy)
+    data = tmp_path / "demo.h5"
+    from dmpc.apps.collect import collect
+
+    collect(data, 2, seconds=0.5, workers=1, seed=0, vx=(-0.8, 0.8), progress=False)
+    finetune(_cfg(prior, tmp_path / "adv", command_bins=3, dataset=str(data), mix_ratio=0.5))
+    from dmpc.robots.go2 import layout
+
+    for ws in pools:
+        raw = ft.command_advantage(ws, layout(), 3)  # applying it again changes nothing: the cell means are 0
+        torch.testing.assert_close(raw.returns, ws.returns, atol=1e-6, rtol=0)
+    with pytest.raises(DmpcError, match="command_bins"):
+        _cfg(prior, tmp_path / "bad", command_bins=-1)

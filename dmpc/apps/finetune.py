@@ -24,7 +24,9 @@ Each iteration:
 4. **Train** ``steps_per_iteration`` AdamW steps on the reward-weighted x0 loss
    (:func:`dmpc.diffusion.training.x0_loss` with per-window weights): in every minibatch of
    ``batch_size`` windows, ``w = exp(R_r / T)``, all but the ``top_k`` largest set to 0, divided by
-   their mean (:func:`reward_weights`).
+   their mean (:func:`reward_weights`). With ``command_bins`` > 0, R_r is replaced by its advantage
+   over the windows of the same command (:func:`command_advantage`), so a backward or turning
+   window competes with windows of its own command, not with forward walking's higher returns.
 5. **Save** (atomically) ``finetune_state.safetensors`` -- weights, EMA (when ``ema_decay``), AdamW
    moments, normalizer, the replay buffer, and in its header the iteration count, the config and the
    return history -- then a loadable ``checkpoint.json`` + ``checkpoint.safetensors`` (``dmpc run`` it
@@ -57,7 +59,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -160,6 +162,9 @@ class FinetuneConfig(Settings):
     fall_penalty: float = Field(1.0, ge=0, description="subtracted from R_r of windows that end in a fall")
     fall_window: int = Field(25, ge=0, description="a window 'ends in a fall' when the episode fell within "
                                                    "this many steps after its last row")
+    command_bins: int = Field(0, ge=0, description="0: weight windows by their return; n > 0: by their advantage "
+                                                   "over the windows whose command (vx, vy, yaw) lies in the same "
+                                                   "cell of an n-per-component grid (a baseline per command bin)")
     from_scratch: bool = Field(False, description="random init, no demonstrations (normalizer from the first "
                                                   "rollouts)")
     model: str | None = Field(None, description="from_scratch without checkpoint: the architecture: "
@@ -290,6 +295,31 @@ def cut_windows(rows: torch.Tensor, seg_len: torch.Tensor, seg_fell: torch.Tenso
     cs = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(r.to(torch.float64), 0)])
     ret = (cs[st + length] - cs[st]) / length - spec.fall_penalty * fl.to(torch.float64)
     return WindowSet(rows, st, length, returns=ret.to(torch.float32), fell=fl)
+
+
+def command_advantage(ws: WindowSet, layout: Layout, bins: int, field: str = "command") -> WindowSet:
+    """``ws`` with each window's return R_r replaced by R_r minus the mean R_r of its command's cell.
+
+    A window's command is ``field`` at its first row; each component is cut into ``bins`` equal-width
+    intervals between its smallest and largest value in ``ws`` (a constant component is one interval),
+    and the cells are the products of those intervals. Every cell's advantages then average 0.
+    """
+    if bins < 1:
+        raise DmpcError(f"command_bins: must be >= 1 here, got {bins}")
+    if field not in layout.names:
+        raise DmpcError(f"command_bins: the layout has no '{field}' field to bin; fields: {', '.join(layout.names)}")
+    if ws.returns is None or ws.num_windows == 0:
+        return ws
+    cmd = ws.rows[ws.starts][:, layout.slice(field)].to(torch.float64)  # (N, C)
+    lo, hi = cmd.min(0).values, cmd.max(0).values
+    width = (hi - lo).clamp_min(1e-12)
+    idx = ((cmd - lo) / width * bins).floor().clamp(0, bins - 1).to(torch.long)  # (N, C), the max in the last bin
+    cell = (idx * (bins ** torch.arange(cmd.shape[1]))).sum(1)  # (N,) one id per cell
+    _, cell = torch.unique(cell, return_inverse=True)
+    r = ws.returns.to(torch.float64)
+    mean = torch.zeros(int(cell.max()) + 1, dtype=torch.float64).index_add_(0, cell, r)
+    mean = mean / torch.bincount(cell).to(torch.float64)
+    return replace(ws, returns=(r - mean[cell]).to(ws.returns.dtype))
 
 
 def windows_in_range(ws: WindowSet, normalizer: Normalizer, limit: float | None) -> WindowSet:
@@ -473,7 +503,10 @@ class _Finetune:
                                      weight_decay=cfg.weight_decay)
         self.cond_idx = self.layout.indices("state") if cfg.condition_first_state else None
         self.buffer = ReplayBuffer(self.H + 1, cfg.window_stride, cfg.buffer_size, self.layout.dim)
-        self.data = [dataset_windows(p, self.H + 1, self.layout, self.returns_spec) for p in cfg.datasets]
+        if cfg.command_bins and "command" not in self.layout.names:
+            raise DmpcError(f"command_bins: the {spec.robot} layout has no 'command' field to bin; set it to 0")
+        self.data = [self._weighted(dataset_windows(p, self.H + 1, self.layout, self.returns_spec))
+                     for p in cfg.datasets]
         self.iteration = 0
         self.history: list[dict[str, Any]] = []
         self.env_steps_total = 0
@@ -569,7 +602,7 @@ class _Finetune:
         windows = self._in_range(self.buffer.windows(self.returns_spec, self.layout))
         t1 = time.perf_counter()
         view.reset(self.phase_bar, total=cfg.steps_per_iteration, description="train")
-        loss = self._train(windows, view)
+        loss = self._train(self._weighted(windows), view)
         self.env_steps_total += ro.env_steps
         lengths = [len(r) for r, _ in ro.segments]
         entry = {
@@ -608,6 +641,10 @@ class _Finetune:
 
     def _in_range(self, ws: WindowSet) -> WindowSet:
         return windows_in_range(ws, self.wrapper.normalizer, self.cfg.max_normalized)
+
+    def _weighted(self, ws: WindowSet) -> WindowSet:
+        """``ws`` with the returns the training weights are made of (advantages with ``command_bins``)."""
+        return command_advantage(ws, self.layout, self.cfg.command_bins) if self.cfg.command_bins else ws
 
     def _train(self, windows: WindowSet, view: ProgressView) -> float | None:
         cfg, dev = self.cfg, self.device
@@ -819,6 +856,7 @@ __all__ = [
     "ReplayBuffer",
     "ReturnSpec",
     "WindowSet",
+    "command_advantage",
     "cut_windows",
     "dataset_windows",
     "finetune",
