@@ -205,13 +205,24 @@ def check_command(command: np.ndarray) -> np.ndarray:
 # leg kinematics (all four legs at once; positions are foot centres relative to the hip joint, trunk frame)
 
 
-def leg_fk(q: np.ndarray) -> np.ndarray:
-    """(4, 3) foot positions relative to each hip joint origin, in the trunk frame, for q (12,)."""
+def _leg_plane(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The terms leg_fk and leg_jacobian share, each (4,) for q (12,): (a, x, zp, s2, c2).
+
+    a is the hip angle; x (forward) and zp (down) place the foot in the leg's plane before the hip
+    rotation, x = -l1 sin(b) - s2 and zp = -l1 cos(b) - c2 for thigh b and calf c, where
+    s2 = l2 sin(b + c) and c2 = l2 cos(b + c) are the calf's parts.
+    """
     q = q.reshape(4, 3)
     a, b, c = q[:, 0], q[:, 1], q[:, 2]
-    l1, l2, d = C.THIGH_LENGTH, C.CALF_LENGTH, C.THIGH_OFFSET_Y
-    x = -l1 * np.sin(b) - l2 * np.sin(b + c)
-    zp = -l1 * np.cos(b) - l2 * np.cos(b + c)
+    l1, l2 = C.THIGH_LENGTH, C.CALF_LENGTH
+    s2, c2 = l2 * np.sin(b + c), l2 * np.cos(b + c)
+    return a, -l1 * np.sin(b) - s2, -l1 * np.cos(b) - c2, s2, c2
+
+
+def leg_fk(q: np.ndarray) -> np.ndarray:
+    """(4, 3) foot positions relative to each hip joint origin, in the trunk frame, for q (12,)."""
+    a, x, zp, _, _ = _leg_plane(q)
+    d = C.THIGH_OFFSET_Y
     y = d * np.cos(a) - zp * np.sin(a)
     z = d * np.sin(a) + zp * np.cos(a)
     return np.stack([x, y, z], axis=1)
@@ -219,19 +230,14 @@ def leg_fk(q: np.ndarray) -> np.ndarray:
 
 def leg_jacobian(q: np.ndarray) -> np.ndarray:
     """(4, 3, 3) d foot / d (hip, thigh, calf) per leg, trunk frame."""
-    q = q.reshape(4, 3)
-    a, b, c = q[:, 0], q[:, 1], q[:, 2]
-    l1, l2, d = C.THIGH_LENGTH, C.CALF_LENGTH, C.THIGH_OFFSET_Y
-    zp = -l1 * np.cos(b) - l2 * np.cos(b + c)
-    dx_db = -l1 * np.cos(b) - l2 * np.cos(b + c)
-    dx_dc = -l2 * np.cos(b + c)
-    dzp_db = l1 * np.sin(b) + l2 * np.sin(b + c)
-    dzp_dc = l2 * np.sin(b + c)
+    a, x, zp, s2, c2 = _leg_plane(q)
+    d = C.THIGH_OFFSET_Y
+    # in the leg plane: d x / d (b, c) = (zp, -c2), d zp / d (b, c) = (-x, s2)
     sa, ca = np.sin(a), np.cos(a)
     jac = np.zeros((4, 3, 3))
-    jac[:, 0, 1], jac[:, 0, 2] = dx_db, dx_dc
-    jac[:, 1, 0], jac[:, 1, 1], jac[:, 1, 2] = -d * sa - zp * ca, -sa * dzp_db, -sa * dzp_dc
-    jac[:, 2, 0], jac[:, 2, 1], jac[:, 2, 2] = d * ca - zp * sa, ca * dzp_db, ca * dzp_dc
+    jac[:, 0, 1], jac[:, 0, 2] = zp, -c2
+    jac[:, 1, 0], jac[:, 1, 1], jac[:, 1, 2] = -d * sa - zp * ca, sa * x, -sa * s2
+    jac[:, 2, 0], jac[:, 2, 1], jac[:, 2, 2] = d * ca - zp * sa, -ca * x, ca * s2
     return jac
 
 
