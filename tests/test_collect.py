@@ -1,6 +1,6 @@
 """`dmpc collect` core: parallel collection, resume, interrupts and kills, refusals, the Go2 recipe.
 
-Most tests use a stand-in gymnasium env (a MuJoCo puck on two slide joints, written below as XML)
+Most tests use a stand-in gymnasium env (the MuJoCo puck of ``tests/puck.py``, on two slide joints)
 through :class:`~dmpc.robots.recipes.ScriptedRecipe`; the Go2 tests run the real robot and demonstrator.
 """
 
@@ -18,6 +18,7 @@ import gymnasium
 import mujoco
 import numpy as np
 import pytest
+from puck import puck_xml
 
 from dmpc.apps.collect import CollectOptions, collect
 from dmpc.cli.collect import add_collect_arguments, options_from_args
@@ -29,24 +30,7 @@ from dmpc.robots.recipes import ScriptedRecipe as GymRecipe
 
 TESTS = Path(__file__).resolve().parent
 
-PUCK_XML = """
-<mujoco>
-  <option timestep="0.01"/>
-  <worldbody>
-    <light pos="0 0 3" dir="0 0 -1"/>
-    <geom name="floor" type="plane" size="5 5 0.1"/>
-    <body name="trunk" pos="0 0 0.1">
-      <joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
-      <joint name="y" type="slide" axis="0 1 0" damping="0.5"/>
-      <geom type="box" size="0.1 0.1 0.1" mass="1" rgba="1 0 0 1" contype="0" conaffinity="0"/>
-    </body>
-  </worldbody>
-  <actuator>
-    <motor joint="x" ctrlrange="-1 1" ctrllimited="true"/>
-    <motor joint="y" ctrlrange="-1 1" ctrllimited="true"/>
-  </actuator>
-</mujoco>
-"""
+PUCK_XML = puck_xml(damping=0.5, gear=1.0)
 PUCK_LAYOUT = Layout((Field("pos", 2), Field("vel", 2), Field("force", 2, "action", ("x", "y"))))
 
 

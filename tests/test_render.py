@@ -10,27 +10,13 @@ import imageio.v3 as iio
 import mujoco
 import numpy as np
 import pytest
+from puck import puck_xml
 
 from dmpc.errors import DmpcError
 from dmpc.io.video import VideoWriter, write_video
 from dmpc.robots.go2 import render
 
-XML = """
-<mujoco>
-  <option timestep="0.01"/>
-  <visual><global offwidth="160" offheight="120"/></visual>
-  <worldbody>
-    <light pos="0 0 4" dir="0 0 -1" directional="true"/>
-    <geom name="floor" type="plane" size="20 20 0.1" rgba="0.2 0.2 0.2 1"/>
-    <body name="trunk" pos="0 0 0.15">
-      <joint name="x" type="slide" axis="1 0 0" damping="0.2"/>
-      <joint name="y" type="slide" axis="0 1 0" damping="0.2"/>
-      <geom type="box" size="0.15 0.15 0.15" mass="1" rgba="1 0 0 1" contype="0" conaffinity="0"/>
-    </body>
-  </worldbody>
-  <actuator><motor joint="x" gear="5"/><motor joint="y" gear="5"/></actuator>
-</mujoco>
-"""
+XML = puck_xml(damping=0.2, gear=5.0, offscreen=(160, 120))  # the red cube
 
 
 def _backend_or_skip() -> str:
