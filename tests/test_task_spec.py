@@ -46,58 +46,37 @@ def _err(path: Path, overrides: list[str] | None = None) -> str:
     return msg
 
 
-def test_unknown_top_level_key_lists_valid_keys(repo: Path) -> None:
-    msg = _err(repo / "tasks/walk.yaml", ["+planer.horizon=3"])
-    assert "planer" in msg and "valid:" in msg and "planner" in msg
-
-
-def test_unknown_planner_key(repo: Path) -> None:
-    msg = _err(repo / "tasks/walk.yaml", ["+planner.horizn=3"])
-    assert "planner.horizn" in msg and "horizon" in msg
-
-
-def test_wrong_type_names_the_key(repo: Path) -> None:
-    msg = _err(repo / "tasks/walk.yaml", ["planner.n_candidates=many"])
-    assert "planner.n_candidates" in msg
-
-
-def test_unknown_term_has_did_you_mean(repo: Path) -> None:
-    msg = _err(repo / "tasks/walk.yaml", ["rewards.tracking.term=velocity_traking_exp"])
-    assert "rewards.tracking.term" in msg and "did you mean 'velocity_tracking_exp'" in msg
-
-
-def test_unknown_param_names_the_key_path(repo: Path) -> None:
-    msg = _err(repo / "tasks/walk.yaml", ["+rewards.tracking.params.sigmaa=1"])
-    assert "rewards.tracking.params.sigmaa" in msg and "sigma" in msg
-
-
-def test_param_wrong_type(repo: Path) -> None:
-    msg = _err(repo / "tasks/walk.yaml", ["rewards.tracking.params.sigma=wide"])
-    assert "rewards.tracking.params.sigma" in msg
-
-
-def test_joint_name_not_in_layout(repo: Path) -> None:
-    msg = _err(repo / "tasks/joint_position_neg.yaml", ["rewards.rear_calf.params.elements=[RR_calf,RL_calff]"])
-    assert "RL_calff" in msg and "RL_calf" in msg
-
-
-def test_field_not_in_layout(repo: Path) -> None:
-    msg = _err(repo / "tasks/joint_position_neg.yaml", ["constraints.rear_calf_box.params.field=qq"])
-    assert "qq" in msg
-
-
-def test_box_low_above_high(repo: Path) -> None:
-    msg = _err(repo / "tasks/joint_position_neg.yaml", ["constraints.rear_calf_box.params.low=-1.0"])
-    assert "rear_calf_box" in msg or "low" in msg
-
-
-def test_infeasible_intersection_refused(repo: Path) -> None:
+# (id, task, overrides, substrings the one-line error must all hold, substrings of which it must hold one)
+ERRORS = [
+    ("unknown-top-level-key", "walk", ["+planer.horizon=3"], ("planer", "valid:", "planner"), ()),
+    ("unknown-planner-key", "walk", ["+planner.horizn=3"], ("planner.horizn", "horizon"), ()),
+    ("wrong-type", "walk", ["planner.n_candidates=many"], ("planner.n_candidates",), ()),
+    ("unknown-term-did-you-mean", "walk", ["rewards.tracking.term=velocity_traking_exp"],
+     ("rewards.tracking.term", "did you mean 'velocity_tracking_exp'"), ()),
+    ("unknown-param", "walk", ["+rewards.tracking.params.sigmaa=1"], ("rewards.tracking.params.sigmaa", "sigma"), ()),
+    ("param-wrong-type", "walk", ["rewards.tracking.params.sigma=wide"], ("rewards.tracking.params.sigma",), ()),
+    ("joint-not-in-layout", "joint_position_neg", ["rewards.rear_calf.params.elements=[RR_calf,RL_calff]"],
+     ("RL_calff", "RL_calf"), ()),
+    ("field-not-in-layout", "joint_position_neg", ["constraints.rear_calf_box.params.field=qq"], ("qq",), ()),
+    ("box-low-above-high", "joint_position_neg", ["constraints.rear_calf_box.params.low=-1.0"],
+     (), ("rear_calf_box", "low")),
     # two boxes on the same joints that do not overlap: each feasible alone, empty together
-    msg = _err(repo / "tasks/joint_position_neg.yaml",
-               ["+constraints.other.type=box", "+constraints.other.params.field=q",
-                "+constraints.other.params.elements=[RR_calf]", "+constraints.other.params.low=-1.2",
-                "+constraints.other.params.high=-1.0"])
-    assert "empty" in msg or "infeasible" in msg
+    ("infeasible-intersection", "joint_position_neg",
+     ["+constraints.other.type=box", "+constraints.other.params.field=q",
+      "+constraints.other.params.elements=[RR_calf]", "+constraints.other.params.low=-1.2",
+      "+constraints.other.params.high=-1.0"],
+     (), ("empty", "infeasible")),
+]
+
+
+@pytest.mark.parametrize(("task", "overrides", "all_of", "one_of"), [c[1:] for c in ERRORS],
+                         ids=[c[0] for c in ERRORS])
+def test_bad_task_is_one_line_naming_it(repo: Path, task: str, overrides: list[str], all_of: tuple[str, ...],
+                                        one_of: tuple[str, ...]) -> None:
+    msg = _err(repo / f"tasks/{task}.yaml", overrides)
+    for part in all_of:
+        assert part in msg
+    assert not one_of or any(part in msg for part in one_of)
 
 
 def test_missing_task_file() -> None:
