@@ -29,22 +29,16 @@ def _direction(direction: list[float], width: int, term: str) -> list[float]:
     return [v / norm for v in d]
 
 
-def _align(gh: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-    """(B,): -(1/H) sum_t (1 - g_t . d)."""
-    return -(1.0 - (gh * d).sum(-1)).mean(-1)
-
-
-def _tv(gh: torch.Tensor, smooth: float) -> torch.Tensor:
-    """(B,): sum_{t>=1} ||g_t - g_{t-1}||_1 (0 for a one-step trajectory)."""
-    return smooth_abs(gh[:, 1:] - gh[:, :-1], smooth).sum(dim=(1, 2))
-
-
 class _GravityBase:
     name = "gravity"
 
-    def _setup(self, ctx: BuildContext, field: str, elements: list[str | int] | None, eps: float) -> Columns:
+    def _setup(self, ctx: BuildContext, field: str, elements: list[str | int] | None, eps: float) -> None:
         self.eps = positive(eps, term=self.name, param="eps")
-        return resolve_columns(ctx, self.name, field, elements)
+        self.g: Columns = resolve_columns(ctx, self.name, field, elements)
+
+    def _unit(self, traj: Trajectory) -> torch.Tensor:
+        """(B, L, w): the gravity field normalized per step, g_t."""
+        return unit(self.g.read(traj), self.eps)
 
 
 @register_reward("gravity_align")
@@ -66,12 +60,18 @@ class GravityAlign(_GravityBase):
         direction: list[float] | tuple[float, ...] = DOWN,
         eps: float = 1e-6,
     ) -> None:
-        self.g = self._setup(ctx, field, elements, eps)
+        self._setup(ctx, field, elements, eps)
+        self._setup_align(direction)
+
+    def _setup_align(self, direction: list[float] | tuple[float, ...]) -> None:
         self.d = Constant(_direction(list(direction), self.g.width, self.name))
 
+    def _align(self, gh: torch.Tensor) -> torch.Tensor:
+        """(B,): -(1/H) sum_t (1 - g_t . d) for the normalized field ``gh`` (B, L, w)."""
+        return -(1.0 - (gh * self.d.like(gh)).sum(-1)).mean(-1)
+
     def __call__(self, traj: Trajectory) -> torch.Tensor:
-        gh = unit(self.g.read(traj), self.eps)
-        return _align(gh, self.d.like(gh))
+        return self._align(self._unit(traj))
 
 
 @register_reward("gravity_tv_l1")
@@ -93,17 +93,23 @@ class GravityTvL1(_GravityBase):
         smooth: float = 0.0,
         eps: float = 1e-6,
     ) -> None:
-        self.g = self._setup(ctx, field, elements, eps)
+        self._setup(ctx, field, elements, eps)
+        self._setup_tv(lambda_tv, smooth)
+
+    def _setup_tv(self, lambda_tv: float, smooth: float) -> None:
         self.lambda_tv = non_negative(lambda_tv, term=self.name, param="lambda_tv")
         self.smooth = non_negative(smooth, term=self.name, param="smooth")
 
+    def _tv(self, gh: torch.Tensor) -> torch.Tensor:
+        """(B,): -lambda_tv sum_{t>=1} ||g_t - g_{t-1}||_1 for the normalized field ``gh`` (0 for one row)."""
+        return -self.lambda_tv * smooth_abs(gh[:, 1:] - gh[:, :-1], self.smooth).sum(dim=(1, 2))
+
     def __call__(self, traj: Trajectory) -> torch.Tensor:
-        gh = unit(self.g.read(traj), self.eps)
-        return -self.lambda_tv * _tv(gh, self.smooth)
+        return self._tv(self._unit(traj))
 
 
 @register_reward("balance")
-class Balance(_GravityBase):
+class Balance(GravityAlign, GravityTvL1):
     """Rewards a level, steady base: gravity_align + gravity_tv_l1 on the same gravity field; returns (B,).
 
     R = -(1/H) sum_t (1 - g_t . d) - lambda_tv sum_{t>=1} ||g_t - g_{t-1}||_1.
@@ -122,11 +128,10 @@ class Balance(_GravityBase):
         smooth: float = 0.0,
         eps: float = 1e-6,
     ) -> None:
-        self.g = self._setup(ctx, field, elements, eps)
-        self.d = Constant(_direction(list(direction), self.g.width, self.name))
-        self.lambda_tv = non_negative(lambda_tv, term=self.name, param="lambda_tv")
-        self.smooth = non_negative(smooth, term=self.name, param="smooth")
+        self._setup(ctx, field, elements, eps)
+        self._setup_align(direction)
+        self._setup_tv(lambda_tv, smooth)
 
     def __call__(self, traj: Trajectory) -> torch.Tensor:
-        gh = unit(self.g.read(traj), self.eps)
-        return _align(gh, self.d.like(gh)) - self.lambda_tv * _tv(gh, self.smooth)
+        gh = self._unit(traj)  # normalized once: both parts read it
+        return self._align(gh) + self._tv(gh)
