@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import inspect
 import json
+import warnings
 from pathlib import Path
 
 import h5py
@@ -97,6 +99,40 @@ def test_windows(tmp_path: Path) -> None:
         ds.windows(5, index=np.array([[1, 5]]))
     with pytest.raises(DmpcError, match="no episode has 20 steps"):
         ds.sample_windows(2, 20)
+
+
+def test_window_length_keyword_and_its_deprecated_name(tmp_path: Path) -> None:
+    """The window size is ``length=`` (its rows, L = H + 1); ``horizon=`` still works for one release, with a
+    DeprecationWarning naming ``length=``, and passing both is a TypeError."""
+    path = tmp_path / "d.h5"
+    write(path, [10, 7, 12])
+    ds = Dataset(path)
+    for method in (ds.window_index, ds.num_windows, ds.windows, ds.sample_windows, ds.labels):
+        params = list(inspect.signature(method).parameters)
+        assert "length" in params and "horizon" not in params, method.__name__
+    calls = {
+        "window_index": lambda **kw: ds.window_index(stride=2, **kw),
+        "num_windows": lambda **kw: ds.num_windows(**kw),
+        "windows": lambda **kw: ds.windows(**kw),
+        "sample_windows": lambda **kw: ds.sample_windows(3, rng=0, **kw),
+        "labels": lambda **kw: ds.labels("time", offset=1, **kw),
+    }
+    for name, call in calls.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # the new name warns about nothing
+            new = call(length=4)
+        with pytest.warns(DeprecationWarning, match=rf"Dataset\.{name}\(\): the keyword horizon= is deprecated.*"
+                                                    r"use length= \(the rows of each window: L = H \+ 1") as rec:
+            old = call(horizon=4)
+        assert rec[0].filename == __file__  # points at the caller
+        np.testing.assert_array_equal(old, new)
+        with pytest.raises(TypeError, match=rf"Dataset\.{name}\(\) got both length= and its deprecated name horizon="):
+            call(length=4, horizon=4)
+    assert ds.num_windows(length=4) == 7 + 4 + 9
+    with pytest.raises(TypeError, match="got both length="):
+        ds.windows(4, horizon=4)  # length by position, horizon by keyword
+    with pytest.raises(TypeError, match="length"):
+        ds.windows()  # type: ignore[call-arg]
 
 
 def test_windows_follow_layout_order(tmp_path: Path) -> None:

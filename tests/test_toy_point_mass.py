@@ -55,3 +55,16 @@ def test_rollout_and_windows() -> None:
         make_windows(ep, 8)
     with pytest.raises(DmpcError):
         pm.simulate(torch.zeros(2, 3), acts)
+
+
+def test_make_windows_length_keyword_and_its_deprecated_name() -> None:
+    """make_windows' window size is ``length=`` (rows, L = H + 1); ``horizon=`` warns for one release."""
+    ep = torch.arange(2 * 7 * 6, dtype=torch.float32).view(2, 7, 6)
+    w = make_windows(ep, length=3, stride=2)
+    assert w.shape == (2 * 3, 3, 6)
+    with pytest.warns(DeprecationWarning, match=r"make_windows\(\): the keyword horizon= is deprecated.*use length="):
+        assert torch.equal(make_windows(ep, horizon=3, stride=2), w)
+    with pytest.raises(TypeError, match="got both length= and its deprecated name horizon="):
+        make_windows(ep, length=3, horizon=3)
+    with pytest.raises(TypeError, match="got both length="):
+        make_windows(ep, 3, horizon=3)

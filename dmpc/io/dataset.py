@@ -23,7 +23,7 @@ The store is our own HDF5 file, not a Minari dataset; :func:`export_minari` conv
   spec list), so a resumed collection skips what is already there.
 * **The dmpc Layout lives beside the data**, as JSON in a root attribute, with the env config;
   writing into a file that holds another layout is refused.
-* **Fast windows.** Training draws windows of H steps. :class:`Dataset` concatenates every
+* **Fast windows.** Training draws windows of L = H + 1 steps. :class:`Dataset` concatenates every
   episode's ``[state, action]`` rows once (float32, ~0.2 KB per step for the Go2) and gathers any
   set of windows with one fancy-indexing operation, no per-window HDF5 reads.
 * One file (not Minari's directory + id + ``MINARI_DATASETS_PATH`` registry), so ``dmpc collect
@@ -57,7 +57,7 @@ Episode attributes: ``complete`` (written last), ``index``, ``length`` (T), ``sp
 parameters) and ``spec`` (JSON: the episode spec it was run from).
 
 Window rows: step t of an episode is ``concat`` in Layout order of ``state[t]`` and ``action[t]``,
-t = 0 .. T-1; a window of length H starting at t covers steps t .. t+H-1 and only windows that fit
+t = 0 .. T-1; a window of length L starting at t covers steps t .. t+L-1 and only windows that fit
 inside one episode exist.
 """
 
@@ -77,6 +77,7 @@ from typing import Any, Literal
 import h5py
 import numpy as np
 
+from dmpc.deprecation import length_was_horizon
 from dmpc.errors import DmpcError
 from dmpc.io.files import clean_stale_tmp, to_jsonable
 from dmpc.layout import Layout
@@ -586,56 +587,60 @@ class Dataset:
             self._rows = np.concatenate(parts) if parts else np.zeros((0, self.layout.dim), np.float32)
         return self._rows
 
-    def _check_h(self, horizon: int, stride: int) -> None:
-        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-            raise DmpcError(f"window length H must be a positive integer, got {horizon!r}")
+    def _check_length(self, length: int, stride: int) -> None:
+        if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or length < 1:
+            raise DmpcError(f"window length L must be a positive integer, got {length!r}")
         if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
             raise DmpcError(f"window stride must be a positive integer, got {stride!r}")
 
-    def window_index(self, horizon: int, stride: int = 1) -> np.ndarray:
-        """(N, 2) int64: (episode position, start step) of every window of length ``horizon``."""
-        self._check_h(horizon, stride)
+    @length_was_horizon
+    def window_index(self, length: int, stride: int = 1) -> np.ndarray:
+        """(N, 2) int64: (episode position, start step) of every window of ``length`` rows."""
+        self._check_length(length, stride)
         parts = [
             np.stack([np.full(len(s), pos), s], axis=1)
             for pos, e in enumerate(self.episodes)
-            if len(s := np.arange(0, e.length - horizon + 1, stride, dtype=np.int64))
+            if len(s := np.arange(0, e.length - length + 1, stride, dtype=np.int64))
         ]
         return np.concatenate(parts).astype(np.int64) if parts else np.zeros((0, 2), np.int64)
 
-    def num_windows(self, horizon: int, stride: int = 1) -> int:
-        return len(self.window_index(horizon, stride))
+    @length_was_horizon
+    def num_windows(self, length: int, stride: int = 1) -> int:
+        return len(self.window_index(length, stride))
 
     def _starts(self, index: np.ndarray) -> np.ndarray:
         offsets = np.concatenate([[0], np.cumsum(self.lengths)])
         return offsets[index[:, 0]] + index[:, 1]
 
+    @length_was_horizon
     def windows(
-        self, horizon: int, stride: int = 1, *, index: np.ndarray | None = None, as_torch: bool = False
+        self, length: int, stride: int = 1, *, index: np.ndarray | None = None, as_torch: bool = False
     ) -> Any:
-        """(N, H, D) float32 trajectories: every window of ``horizon`` steps (or those in ``index``).
+        """(N, L, W) float32 trajectories: every window of L = ``length`` rows (or those in ``index``).
 
         ``index`` is an (N, 2) array of (episode position, start step), e.g. rows of
         :meth:`window_index`; use it (or :meth:`sample_windows`) to draw minibatches without
         materialising every window.
         """
-        idx = self.window_index(horizon, stride) if index is None else np.asarray(index, dtype=np.int64)
-        self._check_h(horizon, stride)
-        self._check_index(idx, horizon)
+        idx = self.window_index(length, stride) if index is None else np.asarray(index, dtype=np.int64)
+        self._check_length(length, stride)
+        self._check_index(idx, length)
         rows = self.rows()
-        out = rows[self._starts(idx)[:, None] + np.arange(horizon)[None, :]]
+        out = rows[self._starts(idx)[:, None] + np.arange(length)[None, :]]
         return _maybe_torch(out, as_torch)
 
+    @length_was_horizon
     def sample_windows(
-        self, n: int, horizon: int, rng: np.random.Generator | int | None = None, *, as_torch: bool = False
+        self, n: int, length: int, rng: np.random.Generator | int | None = None, *, as_torch: bool = False
     ) -> Any:
-        """(n, H, D): ``n`` windows drawn uniformly (with replacement) from all windows."""
-        idx = self.window_index(horizon)
+        """(n, L, W): ``n`` windows of ``length`` rows drawn uniformly (with replacement) from all windows."""
+        idx = self.window_index(length)
         if len(idx) == 0:
-            raise DmpcError(f"{self.path}: no episode has {horizon} steps, so there are no windows of that length")
+            raise DmpcError(f"{self.path}: no episode has {length} steps, so there are no windows of that length")
         rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        return self.windows(horizon, index=idx[rng.integers(0, len(idx), size=int(n))], as_torch=as_torch)
+        return self.windows(length, index=idx[rng.integers(0, len(idx), size=int(n))], as_torch=as_torch)
 
-    def _check_index(self, idx: np.ndarray, horizon: int) -> None:
+    def _check_index(self, idx: np.ndarray, length: int) -> None:
         if idx.ndim != 2 or idx.shape[1] != 2:
             raise DmpcError(f"window index must be (N, 2) (episode, start), got shape {idx.shape}")
         if len(idx) == 0:
@@ -643,8 +648,8 @@ class Dataset:
         if idx[:, 0].min() < 0 or idx[:, 0].max() >= len(self):
             raise DmpcError(f"window index: episode out of range 0..{len(self) - 1}")
         lengths = self.lengths[idx[:, 0]]
-        if idx[:, 1].min() < 0 or np.any(idx[:, 1] + horizon > lengths):
-            raise DmpcError(f"window index: a window of {horizon} steps runs past the end of its episode")
+        if idx[:, 1].min() < 0 or np.any(idx[:, 1] + length > lengths):
+            raise DmpcError(f"window index: a window of {length} steps runs past the end of its episode")
 
     def label_names(self) -> list[str]:
         """Labels present in every episode."""
@@ -673,11 +678,12 @@ class Dataset:
             self._label_cache[name] = (np.concatenate(parts), offsets)
         return self._label_cache[name]
 
+    @length_was_horizon
     def labels(
-        self, name: str, horizon: int, stride: int = 1, *, offset: int = 0, index: np.ndarray | None = None,
+        self, name: str, length: int, stride: int = 1, *, offset: int = 0, index: np.ndarray | None = None,
         as_torch: bool = False,
     ) -> Any:
-        """(N, H, ...) windows of the privileged label ``name``, aligned with :meth:`windows`.
+        """(N, L, ...) windows of L = ``length`` rows of the privileged label ``name``, aligned with :meth:`windows`.
 
         Row j of the window starting at step t is the label at time point ``t + j + offset``:
         ``offset=0`` pairs it with ``state[t + j]``; ``offset=1`` with the time point that action
@@ -685,14 +691,14 @@ class Dataset:
         """
         if offset not in (0, 1):
             raise DmpcError(f"label offset must be 0 or 1, got {offset!r}")
-        idx = self.window_index(horizon, stride) if index is None else np.asarray(index, dtype=np.int64)
-        self._check_index(idx, horizon)
+        idx = self.window_index(length, stride) if index is None else np.asarray(index, dtype=np.int64)
+        self._check_index(idx, length)
         data, offsets = self._label_all(name)
         counts = np.diff(offsets)
-        if len(idx) and np.any(idx[:, 1] + horizon + offset > counts[idx[:, 0]]):
+        if len(idx) and np.any(idx[:, 1] + length + offset > counts[idx[:, 0]]):
             raise DmpcError(f"{self.path}: label '{name}' has T rows, so offset={offset} runs past the episode end")
         starts = offsets[idx[:, 0]] + idx[:, 1] + offset
-        return _maybe_torch(data[starts[:, None] + np.arange(horizon)[None, :]], as_torch)
+        return _maybe_torch(data[starts[:, None] + np.arange(length)[None, :]], as_torch)
 
 
 def dataset_dt(ds: Any) -> float | None:

@@ -9,7 +9,7 @@ State ``pos`` (x, y) and ``vel`` (x, y); action ``force`` (x, y); per-step vecto
 Row t of a trajectory holds (s_t, a_t), so s_{t+1} = f(s_t, a_t) between consecutive rows.
 
 Data: PD controllers chasing random goals that jump at random times, with per-episode gains and
-action noise of per-episode size, cut into sliding windows (N, H, D).
+action noise of per-episode size, cut into sliding windows (N, L, D) of L rows.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import torch
 
+from dmpc.deprecation import length_was_horizon
 from dmpc.errors import DmpcError
 from dmpc.layout import Field, Layout
 
@@ -104,14 +105,15 @@ class PointMass:
         return torch.stack(rows, dim=1)
 
 
-def make_windows(episodes: torch.Tensor, horizon: int, stride: int = 1) -> torch.Tensor:
-    """(M, T, D) episodes -> (N, horizon, D) sliding windows, N = M * ((T - horizon) // stride + 1)."""
+@length_was_horizon
+def make_windows(episodes: torch.Tensor, length: int, stride: int = 1) -> torch.Tensor:
+    """(M, T, D) episodes -> (N, L, D) sliding windows of L = ``length`` rows, N = M * ((T - L) // stride + 1)."""
     if episodes.ndim != 3:
         raise DmpcError(f"episodes must be (M, T, D), got {tuple(episodes.shape)}")
-    if not 1 <= horizon <= episodes.shape[1] or stride < 1:
-        raise DmpcError(f"need 1 <= horizon <= {episodes.shape[1]} and stride >= 1, got {horizon} and {stride}")
-    win = episodes.unfold(1, horizon, stride)  # (M, n, D, H)
-    return win.permute(0, 1, 3, 2).reshape(-1, horizon, episodes.shape[2]).contiguous()
+    if not 1 <= length <= episodes.shape[1] or stride < 1:
+        raise DmpcError(f"need 1 <= length <= {episodes.shape[1]} and stride >= 1, got {length} and {stride}")
+    win = episodes.unfold(1, length, stride)  # (M, n, D, L)
+    return win.permute(0, 1, 3, 2).reshape(-1, length, episodes.shape[2]).contiguous()
 
 
 def generate_dataset(num_episodes: int = 256, length: int = 64, horizon: int = 10, stride: int = 2,
