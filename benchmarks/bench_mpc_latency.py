@@ -118,7 +118,7 @@ def inference_scheduler(train: Scheduler, ddim_steps: int | None) -> Scheduler:
 
 # -- the toy ----------------------------------------------------------------------------------------
 class GoalReward:
-    """R = -(1/H) sum_t ||pos_t - goal||^2 with a goal that can be moved between plans; (B,)."""
+    """R = -(1/L) sum_t ||pos_t - goal||^2 with a goal that can be moved between plans; (B,)."""
 
     def __init__(self, layout: Layout, envs: int, candidates: int) -> None:
         self.cols = layout.index("pos")

@@ -43,7 +43,7 @@ class _GravityBase:
 
 @register_reward("gravity_align")
 class GravityAlign(_GravityBase):
-    """Rewards a body-frame gravity direction aligned with ``direction`` (-(1/H) sum_t (1 - g_t . d)); returns (B,).
+    """Rewards a body-frame gravity direction aligned with ``direction`` (-(1/L) sum_t (1 - g_t . d)); returns (B,).
 
     g_t is the gravity field normalized per step, d the normalized ``direction`` (default
     straight down, i.e. a level base). The value lies in [-2, 0].
@@ -67,7 +67,7 @@ class GravityAlign(_GravityBase):
         self.d = Constant(_direction(list(direction), self.g.width, self.name))
 
     def _align(self, gh: torch.Tensor) -> torch.Tensor:
-        """(B,): -(1/H) sum_t (1 - g_t . d) for the normalized field ``gh`` (B, L, w)."""
+        """(B,): -(1/L) sum_t (1 - g_t . d) for the normalized field ``gh`` (B, L, w)."""
         return -(1.0 - (gh * self.d.like(gh)).sum(-1)).mean(-1)
 
     def __call__(self, traj: Trajectory) -> torch.Tensor:
@@ -112,7 +112,7 @@ class GravityTvL1(_GravityBase):
 class Balance(GravityAlign, GravityTvL1):
     """Rewards a level, steady base: gravity_align + gravity_tv_l1 on the same gravity field; returns (B,).
 
-    R = -(1/H) sum_t (1 - g_t . d) - lambda_tv sum_{t>=1} ||g_t - g_{t-1}||_1.
+    R = -(1/L) sum_t (1 - g_t . d) - lambda_tv sum_{t>=1} ||g_t - g_{t-1}||_1.
     """
 
     name = "balance"

@@ -24,7 +24,7 @@ class _FieldTarget:
 
 @register_reward("field_target_l1")
 class FieldTargetL1(_FieldTarget):
-    """Rewards a field near a target (minus the step-mean L1 error, -(1/H) sum_t ||x_t - target||_1); returns (B,).
+    """Rewards a field near a target (minus the step-mean L1 error, -(1/L) sum_t ||x_t - target||_1); returns (B,).
 
     ``smooth`` > 0 replaces |x| by sqrt(x^2 + smooth^2), which has a useful gradient at 0.
     """
@@ -49,7 +49,7 @@ class FieldTargetL1(_FieldTarget):
 
 @register_reward("field_target_l2")
 class FieldTargetL2(_FieldTarget):
-    """Rewards a field near a target (-(1/H) sum_t ||x_t - target||^2, the step-mean squared error); returns (B,)."""
+    """Rewards a field near a target (-(1/L) sum_t ||x_t - target||^2, the step-mean squared error); returns (B,)."""
 
     name = "field_target_l2"
 

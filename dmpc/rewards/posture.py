@@ -17,7 +17,7 @@ from dmpc.rewards.field_target import FieldTargetL2
 class JointPostureL2(FieldTargetL2):
     """Rewards joint positions near a target posture (minus the step-mean squared L2 error); returns (B,).
 
-    R = -(1/H) sum_t ||q_t - q_tar||^2 over the selected elements of ``field``. ``target`` is one
+    R = -(1/L) sum_t ||q_t - q_tar||^2 over the selected elements of ``field``. ``target`` is one
     number for every element or a list with one value per selected element. The same kernel as
     ``field_target_l2``, under the name a posture task reads best with.
     """
@@ -29,7 +29,7 @@ class JointPostureL2(FieldTargetL2):
 class JointRangeL2:
     """Penalizes joint positions outside [low, high] (step-mean squared excess); returns (B,).
 
-    R = -(1/H) sum_t (||[q_t - high]_+||^2 + ||[low - q_t]_+||^2). ``low`` / ``high`` are one number
+    R = -(1/L) sum_t (||[q_t - high]_+||^2 + ||[low - q_t]_+||^2). ``low`` / ``high`` are one number
     or one value per selected element; either side may be left open (its default is infinite), but
     not both, and low > high is refused.
     """

@@ -16,7 +16,7 @@ from dmpc.rewards._checks import Columns, Constant, non_negative, positive, reso
 class VelocityTrackingExp:
     """Rewards base velocity that follows the command (step-mean of exp kernels on xy and yaw-rate error); returns (B,).
 
-    R = (1/H) sum_t [exp(-||v_xy,t - c_xy,t||^2 / sigma) + yaw_weight * exp(-(w_z,t - c_yaw,t)^2 / sigma_yaw)].
+    R = (1/L) sum_t [exp(-||v_xy,t - c_xy,t||^2 / sigma) + yaw_weight * exp(-(w_z,t - c_yaw,t)^2 / sigma_yaw)].
     v_xy is ``lin_vel_elements`` of ``lin_vel_field`` (default its first two components), w_z is
     ``yaw_element`` of ``ang_vel_field`` (default its third), and the command (vx, vy, yaw_rate) is
     ``command_elements`` of ``command_field``, or the fixed ``target`` (vx, vy, yaw_rate) when given.
