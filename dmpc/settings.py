@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 import pydantic
+import pydantic_core
 
 from dmpc.errors import DmpcError, validation_error
 
@@ -55,6 +56,15 @@ class Settings(pydantic.BaseModel):
             raise cls.error(exc) from None
 
     coerce = parse
+
+    @classmethod
+    def json_defaults(cls) -> dict[str, Any]:
+        """Every field with a default, as the JSON value ``model_dump(mode="json")`` would give it."""
+        out = {}
+        for name, info in cls.model_fields.items():
+            if not info.is_required():
+                out[name] = pydantic_core.to_jsonable_python(info.get_default(call_default_factory=True))
+        return out
 
 
 def _fields_at(model: type[pydantic.BaseModel], path: tuple[Any, ...]) -> list[str]:

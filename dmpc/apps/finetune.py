@@ -733,7 +733,7 @@ class _Finetune:
         self.dist.check_same(f"the state read from {path} (is out on a shared file system?)",
                              str(doc.get("tensors_sha256")))
         run_state.check_same_config(doc, self.cfg.model_dump(mode="json"), self.cfg.sha256(), RESUME_FREE_FIELDS,
-                                    path.parent)
+                                    path.parent, defaults=FinetuneConfig.json_defaults())
         try:
             self.model.load_state_dict(strip_prefix(tensors, "model"))
             if self.ema is not None:

@@ -308,7 +308,8 @@ class _Run:
         tensors, doc = read_state(path, STATE_FORMAT, STATE_VERSION, "training state")
         self.dist.check_same(f"the state read from {path} (is out on a shared file system?)",
                              str(doc.get("tensors_sha256")))
-        check_same_config(doc, self.cfg.model_dump(mode="json"), self.cfg.sha256(), RESUME_FREE_FIELDS, path.parent)
+        check_same_config(doc, self.cfg.model_dump(mode="json"), self.cfg.sha256(), RESUME_FREE_FIELDS, path.parent,
+                          defaults=type(self.cfg).json_defaults())
         for key in ("sha256", "n_train", "n_val"):
             if doc["data"].get(key) != self.data_info.get(key):
                 raise DmpcError(f"resume: the training data differ from the saved run's ({key}: "

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -95,13 +95,19 @@ def prepare_run_folder(out: Path, *, state_file: str, owned: Iterable[str], resu
 
 
 def check_same_config(doc: dict[str, Any], config: dict[str, Any], sha256: str, free: Iterable[str],
-                      folder: Path) -> None:
-    """Refuse to resume when the config differs from the saved one outside the ``free`` fields."""
+                      folder: Path, defaults: Mapping[str, Any] | None = None) -> None:
+    """Refuse to resume when the config differs from the saved one outside the ``free`` fields.
+
+    ``defaults`` (JSON values): a field the saved config lacks (a version that did not have it yet)
+    counts as saved at its default, so adding a field does not orphan the runs saved before it.
+    """
     if doc.get("config_sha256") == sha256:
         return
-    saved = doc.get("config", {})
+    saved = {**dict(defaults or {}), **doc.get("config", {})}
     free = set(free)
     diff = [k for k in config if k not in free and saved.get(k) != config[k]]
+    if not diff and saved.keys() >= config.keys():
+        return
     detail = ", ".join(f"{k} ({saved.get(k)!r} saved, {config[k]!r} now)" for k in diff) or "config hash"
     raise DmpcError(f"resume: the config differs from the saved run in {folder}: {detail}")
 
