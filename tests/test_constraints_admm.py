@@ -1,4 +1,4 @@
-"""The fast path's machinery: the batched ADMM engine, its polish, and the split into components."""
+"""The fast path's machinery: the batched ADMM and its polish, the polytope solver, the split into components."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ import torch
 import dmpc.constraints as C
 from dmpc.constraints.admm import AdmmSettings, BallRows, BatchedADMM
 from dmpc.constraints.cones import ball_norm, project_ball
+from dmpc.constraints.fast_projection import FastProjector
+from dmpc.constraints.polytope_qp import PolytopeQP, PolytopeSettings
 from dmpc.errors import NonFiniteError
 from dmpc.layout import Field, Layout
 from dmpc.registry import BuildContext
@@ -83,12 +85,19 @@ def test_one_variable_components_are_clamped_in_closed_form() -> None:
     assert eng.solve(y, lo, hi).flatten().tolist() == [0.5, 0.5, 0.7, 1.9, 2.0]
 
 
+def admm_only(s: C.Polytope, settings: AdmmSettings | None = None) -> FastProjector:
+    """The set's rows with every component through the batched ADMM (a polytope's fast path uses PolytopeQP)."""
+    return FastProjector(s.blocks(), s.length, s.dim, settings, structured=False)
+
+
 def test_points_inside_are_returned_unchanged() -> None:
     s = C.polytope(CTX, field="q", A=[[1.0] * 12, [1.0, -1.0] * 6], b=[1.0, 1.0])
     y = 0.05 * torch.rand(8, 12, 15, dtype=F64)
-    out = s.project(y)
-    assert torch.equal(out, y)
-    assert s.fast_projector().engines[0].info.inside == 8 * 12
+    assert torch.equal(s.project(y), y)
+    assert s.fast_projector().polytopes[0].info.inside == 8 * 12
+    admm = admm_only(s)
+    assert torch.equal(admm.project(y), y)
+    assert admm.engines[0].info.inside == 8 * 12
 
 
 def test_polish_makes_the_fast_path_exact() -> None:
@@ -96,15 +105,15 @@ def test_polish_makes_the_fast_path_exact() -> None:
     A, b = rng.normal(size=(20, 12)), rng.uniform(0.5, 1.5, 20)
     s = C.polytope(CTX, field="q", A=A.tolist(), b=b.tolist())
     y = 2 * torch.randn(16, 12, 15, dtype=F64, generator=torch.Generator().manual_seed(0))
-    fast = s.project_fast(y)
-    info = s.fast_projector().engines[0].info
+    admm = admm_only(s)
+    fast = admm.project(y)
+    info = admm.engines[0].info
     assert info.polished > 0.9 * 16 * 12 and info.unfinished == 0
     assert float((fast - s.project_cvxpy(y)).abs().max()) <= 1e-5
     # without the polish the residual test alone also gets there, in more iterations
-    s2 = C.polytope(CTX, field="q", A=A.tolist(), b=b.tolist())
-    s2.settings = AdmmSettings(polish=False)
-    slow = s2.project_fast(y)
-    assert s2.fast_projector().engines[0].info.iterations > info.iterations
+    admm2 = admm_only(s, AdmmSettings(polish=False))
+    slow = admm2.project(y)
+    assert admm2.engines[0].info.iterations > info.iterations
     assert float((slow - fast).abs().max()) <= 1e-6
 
 
@@ -147,3 +156,119 @@ def test_ball_projections_are_exact(p: float) -> None:
     inside = v / (ball_norm(v, p)[:, None] / r[:, None] * 2)  # strictly inside: unchanged
     assert torch.equal(project_ball(inside, r, p), inside)
     assert torch.equal(project_ball(v, torch.zeros(64, dtype=F64), p), torch.zeros_like(v))
+
+
+# -- the polytope solver: interior-point guess, exact active-set solve, certificate --------------
+def unit_rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    norms = np.linalg.norm(A, axis=1)
+    return A / norms[:, None], b / norms
+
+
+def qp_solve(A: np.ndarray, b: np.ndarray, y: np.ndarray, settings: PolytopeSettings | None = None
+             ) -> tuple[np.ndarray, np.ndarray, PolytopeQP]:
+    qp = PolytopeQP(A, settings)
+    x, ok = qp.solve(torch.tensor(y), torch.tensor(b).expand(y.shape[0], -1))
+    return x.numpy(), ok.numpy(), qp
+
+
+@pytest.mark.parametrize(("m", "n", "seed"), [(30, 12, 0), (8, 3, 1), (40, 6, 2)])
+def test_polytope_qp_matches_cvxpy_on_random_polytopes(m: int, n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    A, b = unit_rows(rng.normal(size=(m, n)), rng.uniform(0.2, 1.5, m))  # b > 0: the origin is inside
+    outside = 2 * rng.normal(size=(48, n))
+    inside = 0.01 * rng.normal(size=(8, n))
+    on = reference(A, outside[:8], np.full(m, -np.inf), b)  # points on the boundary
+    y = np.vstack([outside, inside, on])
+    x, ok, qp = qp_solve(A, b, y)
+    assert ok.all() and qp.info.uncertified == 0
+    assert qp.info.inside >= 8 and sum(qp.info.certified) == y.shape[0] - qp.info.inside
+    ref = reference(A, y, np.full(m, -np.inf), b)
+    assert np.abs(x - ref).max() <= 1e-5  # the reference's own accuracy (cvx_projection.ACCURACY)
+    # feasible, and at least as near to y as the reference's point (to round-off): the projection
+    assert (x @ A.T - b).max() <= 1e-9
+    assert (np.linalg.norm(x - y, axis=1) <= np.linalg.norm(ref - y, axis=1) + 1e-9).all()
+    assert np.array_equal(x[48:56], inside)  # inside: returned unchanged
+
+
+def test_polytope_qp_degenerate_active_sets() -> None:
+    # three rows through the vertex (1, 1) in 2-D: more active rows than dimensions, multipliers not unique
+    A, b = unit_rows(np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]), np.array([1.0, 1.0, 2.0]))
+    y = np.array([[3.0, 3.0], [3.0, 1.5], [5.0, 1.0], [2.0, 2.0 + 1e-7], [0.5, 0.5]])
+    x, ok, _ = qp_solve(A, b, y)
+    assert ok.all()
+    assert np.abs(x - [[1, 1], [1, 1], [1, 1], [1, 1], [0.5, 0.5]]).max() <= 1e-10
+    # duplicated rows and a multiple of a row (the same after unit scaling) with the same bound
+    A, b = unit_rows(np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [2.0, 0.0]]), np.array([1.0, 1.0, 1.0, 2.0]))
+    x, ok, _ = qp_solve(A, b, np.array([[3.0, 3.0], [3.0, 0.0], [0.0, -4.0]]))
+    assert ok.all()
+    assert np.abs(x - [[1, 1], [1, 0], [0, -4]]).max() <= 1e-10
+    # a pyramid: four faces through the apex (0, 0, 1) in 3-D
+    A, b = unit_rows(np.array([[1.0, 0, 1], [-1, 0, 1], [0, 1, 1], [0, -1, 1]]), np.ones(4))
+    y = np.array([[0.0, 0.0, 5.0], [0.1, 0.0, 3.0], [0.0, 0.0, 1.0 + 1e-7], [3.0, 0.0, 0.0], [0.3, -0.2, 4.0]])
+    x, ok, _ = qp_solve(A, b, y)
+    assert ok.all()
+    assert np.abs(x - reference(A, y, np.full(4, -np.inf), b)).max() <= 1e-5
+    assert np.abs(x[:3] - [0, 0, 1]).max() <= 1e-10 and np.abs(x[3] - [2, 0, -1]).max() <= 1e-10
+
+
+def test_polytope_qp_reports_what_it_cannot_certify() -> None:
+    rng = np.random.default_rng(4)
+    A, b = unit_rows(rng.normal(size=(30, 12)), rng.uniform(0.5, 1.5, 30))
+    y = 2 * rng.normal(size=(64, 12))
+    x, ok, qp = qp_solve(A, b, y, PolytopeSettings(schedule=(3,), rounds=1))  # three steps: a poor guess
+    assert 0 < qp.info.uncertified == int((~ok).sum()) and qp.info.certified == [int(ok.sum())]
+    assert np.array_equal(x[~ok], y[~ok])  # uncertified: returned as they came
+    assert np.abs(x[ok] - reference(A, y[ok], np.full(30, -np.inf), b)).max() <= 1e-5
+
+
+def test_uncertified_polytope_instances_fall_back_to_the_admm() -> None:
+    rng = np.random.default_rng(5)
+    A, b = rng.normal(size=(30, 12)), rng.uniform(0.5, 1.5, 30)
+    s = C.polytope(CTX, field="q", A=A.tolist(), b=b.tolist())
+    proj = s.fast_projector()
+    proj.polytopes[0].settings = PolytopeSettings(schedule=(1,), rounds=1)
+    y = 2 * torch.randn(4, 12, 15, dtype=F64, generator=torch.Generator().manual_seed(1))
+    fast = s.project_fast(y)
+    qp_info, admm_info = proj.polytopes[0].info, proj.engines[0].info
+    assert qp_info.uncertified > 0
+    assert admm_info.polished + admm_info.converged + admm_info.inside == qp_info.uncertified
+    assert float((fast - s.project_cvxpy(y)).abs().max()) <= 1e-5
+    assert float(s.violation(fast).max()) <= 1e-9
+
+
+def test_polytope_fast_path_handles_duplicate_and_degenerate_rows() -> None:
+    # on j0..j2: a pyramid whose four faces meet at the apex (0, 0, 1), a duplicate of a face, a multiple of it
+    # with a looser bound, and a floor; points above the apex project onto it (four rows active, three entries)
+    A = [[1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [0.0, -1.0, 1.0], [1.0, 0.0, 1.0], [3.0, 0.0, 3.0],
+         [0.0, 0.0, -1.0]]
+    b = [1.0, 1.0, 1.0, 1.0, 1.0, 3.6, 2.0]
+    s = C.polytope(CTX, field="q", elements=["j0", "j1", "j2"], A=A, b=b)
+    assert [qp.m for qp in s.fast_projector().polytopes] == [5]  # the duplicate and the multiple merged
+    g = torch.Generator().manual_seed(2)
+    y = 2 * torch.randn(8, 12, 15, dtype=F64, generator=g)
+    y[:4, :, 2] = 3.0 + torch.rand(4, 12, dtype=F64, generator=g)  # above the apex
+    y[:4, :, :2] *= 0.1
+    fast = s.project_fast(y)
+    assert s.fast_projector().polytopes[0].info.uncertified == 0
+    assert float((fast - s.project_cvxpy(y)).abs().max()) <= 1e-5
+    assert float(s.violation(fast).max()) <= 1e-10
+    # in the apex's normal cone {|u| + |v| <= w - 1}: exactly the apex
+    at_apex = y[..., 0].abs() + y[..., 1].abs() <= y[..., 2] - 1.0
+    assert int(at_apex.sum()) >= 40
+    apex = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+    assert float((fast[..., :3][at_apex] - apex).abs().max()) <= 1e-10
+    assert torch.equal(fast[..., 3:], y[..., 3:])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+def test_polytope_fast_path_keeps_dtype_and_device(dtype: torch.dtype, device: str) -> None:
+    rng = np.random.default_rng(6)
+    A, b = rng.normal(size=(30, 12)), rng.uniform(0.5, 1.5, 30)
+    s = C.polytope(BuildContext(layout=LAYOUT, length=12, dt=0.02, device=device), field="q", A=A.tolist(),
+                   b=b.tolist())
+    y = (2 * torch.randn(4, 12, 15, dtype=F64, generator=torch.Generator().manual_seed(3))).to(device, dtype)
+    out = s.project(y)
+    assert out.dtype == dtype and out.device == y.device
+    assert torch.equal(out, s.project(y.double()).to(dtype))  # computed in float64 either way
+    assert float((out.double().cpu() - s.project_cvxpy(y.double().cpu())).abs().max()) <= 1e-5

@@ -50,8 +50,9 @@ def poly() -> ConstraintSet:
     return build("polytope", field="action", A=POLY_A.tolist(), b=POLY_B.tolist())
 
 
-# name -> (builder, tolerance of |fast - exact| / (1 + max |y|)): exact methods are held to the exact
-# path's own accuracy; the ADMM (polished when it can be, else stopped at residual 1e-9) to 2x that
+# name -> (builder, tolerance of |fast - exact| / (1 + max |y|)): exact methods (polytopes: certified
+# active-set solves) are held to the exact path's own accuracy; the ADMM (polished when it can be, else
+# stopped at residual 1e-9) to 2x that
 SETS: dict[str, tuple[Callable[[], ConstraintSet], float]] = {
     "joint_limits": (lambda: snippet("joint_limits"), ACCURACY),
     "action_rate": (lambda: snippet("action_rate"), ACCURACY),
@@ -66,7 +67,9 @@ SETS: dict[str, tuple[Callable[[], ConstraintSet], float]] = {
                               ACCURACY),
     "box and rate_limit, same columns": (lambda: C.Intersection([build("box", field="action", low=-0.5, high=0.5),
                                                                  snippet("action_rate")]), ACCURACY),
-    "polytope 30x12": (poly, 2 * ACCURACY),
+    "polytope 30x12": (poly, ACCURACY),
+    "polytope 30x12 + box": (lambda: C.Intersection([poly(), build("box", field="action", low=-0.6, high=0.6)]),
+                             ACCURACY),
     "norm_ball p=2": (lambda: build("norm_ball", field="action", radius=1.5, center=0.1), ACCURACY),
     "norm_ball p=1": (lambda: build("norm_ball", field="action", radius=2.0, p=1), ACCURACY),
     "norm_ball p=inf": (lambda: build("norm_ball", field="action", radius=0.5, p="inf"), ACCURACY),

@@ -5,7 +5,7 @@ Every set reads the selected elements ``x_t`` (k of them) of one field at the se
 =============  =========================================  ===========================================
 builder        set                                        fast path (``method="fast"``)
 =============  =========================================  ===========================================
-``polytope``   ``A x_t <= b`` at every selected step      batched ADMM + polish (exact on success)
+``polytope``   ``A x_t <= b`` at every selected step      certified active-set solve, else ADMM (exact)
 ``norm_ball``  ``||x_t - center||_p <= radius``, p 1/2/inf  closed form (l1: sort-based, exact)
 ``affine_eq``  ``A x_t = b`` at every selected step       closed form ``x - A^+ (A x - b)``
 ``rate_limit`` ``|x_t - x_{t-1}| <= delta`` elementwise,  exact dynamic programme over t, one chain per
@@ -15,9 +15,10 @@ builder        set                                        fast path (``method="f
 ``method="cvxpy"`` solves the exact projection of all candidates in one stacked cvxpy problem
 (see :mod:`dmpc.constraints.cvx_projection`, within ``ACCURACY`` = 1e-5 of the true projection,
 relative to 1 + max |y|). Both paths return the Euclidean projection: the closed forms, the chain
-programme and the polished ADMM instances are exact to round-off, ADMM instances that stop on the
-residual test are within about 1e-8; tests/test_constraints_exactness.py holds every fast path to
-the exact path's accuracy.
+programme, the polytope's certified active-set solves (:mod:`dmpc.constraints.polytope_qp`) and the
+polished ADMM instances are exact to round-off, ADMM instances that stop on the residual test are
+within about 1e-8; tests/test_constraints_exactness.py holds every fast path to the exact path's
+accuracy.
 """
 
 from __future__ import annotations

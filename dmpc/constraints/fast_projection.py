@@ -16,7 +16,10 @@ between them. Each stack is solved by the cheapest exact method its structure al
 * a chain (rows that bound x_t - x_{t-1} of consecutive entries, plus bounds on single entries: a
   rate limit, a box with a rate, or both on the same element): the dynamic programme of
   :mod:`dmpc.constraints.chain`, exact in n steps;
-* anything else (polytopes, balls, sets coupled across elements): a
+* inequality rows on a few entries (a polytope on some elements at each step, alone or with boxes on
+  them): :class:`~dmpc.constraints.polytope_qp.PolytopeQP` (interior-point guess of the active rows, exact
+  solve, KKT certificate), the instances it does not certify through the ADMM below;
+* anything else (balls, equalities, sets coupled across many entries): a
   :class:`~dmpc.constraints.admm.BatchedADMM` with polishing.
 
 Entries that no row touches are left as they are.
@@ -33,6 +36,7 @@ import torch
 
 from dmpc.constraints.admm import AdmmSettings, BallRows, BatchedADMM
 from dmpc.constraints.chain import ChainEngine
+from dmpc.constraints.polytope_qp import PolytopeQP
 from dmpc.errors import DmpcError
 
 if TYPE_CHECKING:
@@ -159,6 +163,46 @@ class _AdmmGroup(_Group):
         return x.reshape(B, C, n)
 
 
+@dataclass
+class _PolytopeGroup(_AdmmGroup):
+    """Inequality rows on a few entries: :class:`PolytopeQP` on the one-sided rows ``sign * a_r x <= bound``,
+    the ADMM (``engine``, on the original rows) for the instances the QP does not certify."""
+
+    qp: PolytopeQP | None = None
+    bound: np.ndarray | None = None  # (C, m1): the one-sided rows' bounds per component
+
+    def solve(self, y: torch.Tensor) -> torch.Tensor:
+        assert self.qp is not None and self.engine is not None
+        B, C, n = y.shape
+        m1 = self.qp.m
+        yf = y.reshape(B * C, n)
+        x, ok = self.qp.solve(yf, self.tensor("bound", y.device).expand(B, C, m1).reshape(B * C, m1))
+        if not bool(ok.all()):
+            bad = torch.nonzero(~ok).squeeze(-1)
+            m = self.lo.shape[1]
+            lo = self.tensor("lo", y.device).expand(B, C, m).reshape(B * C, m)[bad]
+            hi = self.tensor("hi", y.device).expand(B, C, m).reshape(B * C, m)[bad]
+            x[bad] = self.engine.solve(yf[bad], lo, hi)
+        return x.reshape(B, C, n)
+
+
+POLYTOPE_MAX_ENTRIES = 32  # larger components (rows coupling many steps) stay on the ADMM
+
+
+def _one_sided(local: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Interval rows ``lo <= a_r x <= hi`` (C components) as one-sided rows ``A1 x <= bound`` (m1, n), (C, m1).
+
+    None when a row's bound is finite in some components and infinite in others (the rows must be the
+    same for the whole stack) or when no bound is finite."""
+    fin_hi, fin_lo = np.isfinite(hi), np.isfinite(lo)
+    if (fin_hi.any(0) != fin_hi.all(0)).any() or (fin_lo.any(0) != fin_lo.all(0)).any():
+        return None
+    up, down = fin_hi.all(0), fin_lo.all(0)
+    if not (up.any() or down.any()):
+        return None
+    return np.vstack([local[up], -local[down]]), np.hstack([hi[:, up], -lo[:, down]])
+
+
 def _stack_rows(blocks: Sequence[RowBlock], dim: int) -> tuple | None:
     """One row system for all blocks: (entries, A (CSR, unit interval rows, parallel rows merged), lo, hi,
     center, radius, ball group id (-1 = interval row), p); None when there are no rows."""
@@ -283,7 +327,10 @@ class FastProjector:
             if engine.empty:
                 raise DmpcError("the constraint set is empty (no sequence meets the step and entry bounds)")
             return _ChainGroup(entries, lo_g, hi_g, engine=engine)
-        return _AdmmGroup(entries, lo_g, hi_g, BatchedADMM(local, eq, (), self.settings))
+        engine = BatchedADMM(local, eq, (), self.settings)
+        if not eq.any() and local.shape[1] <= POLYTOPE_MAX_ENTRIES and (rows := _one_sided(local, lo_g, hi_g)):
+            return _PolytopeGroup(entries, lo_g, hi_g, engine, qp=PolytopeQP(rows[0]), bound=rows[1])
+        return _AdmmGroup(entries, lo_g, hi_g, engine)
 
     # -- projection -----------------------------------------------------------------------------
     def project(self, tau: torch.Tensor) -> torch.Tensor:
@@ -298,8 +345,13 @@ class FastProjector:
 
     @property
     def engines(self) -> list[BatchedADMM]:
-        """The ADMM engines (their ``info`` says what the last solve did)."""
+        """The ADMM engines, polytopes' fallbacks included (their ``info`` says what the last solve did)."""
         return [g.engine for g in self.groups if isinstance(g, _AdmmGroup) and g.engine is not None]
+
+    @property
+    def polytopes(self) -> list[PolytopeQP]:
+        """The polytope solvers (their ``info`` says what the last solve did)."""
+        return [g.qp for g in self.groups if isinstance(g, _PolytopeGroup) and g.qp is not None]
 
 
 def _interval_of_rows(a: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,236 @@
+"""Exact batched projections onto polytopes: an interior-point guess of the active rows, an exact solve, a certificate.
+
+For N points ``y`` (N, n) and bounds ``b`` (N, m) of one matrix A (m, n; rows of unit norm, as the fast
+projector normalizes them) :class:`PolytopeQP` returns the Euclidean projection of every point onto
+``{x : A x <= b}`` and says which instances it certified exact; the caller solves the others another way
+(:class:`~dmpc.constraints.fast_projection.FastProjector` sends them to the batched ADMM). In float64:
+
+1. Points already inside (``A y <= b + tol``) are returned unchanged.
+2. Mehrotra predictor-corrector interior-point steps on ``min 1/2 ||x - y||^2 s.t. A x + s = b, s >= 0``,
+   started at ``lam = 0.2 max_i (a_i y - b_i)`` (scale-free) and kept dual feasible (``x = y - A^T lam``
+   throughout, so only s, lam and the primal residual are carried): one batched Cholesky factor of the
+   n x n matrix ``I + A^T diag(lam / s) A`` and two solves per step, the same number of steps for every
+   instance (no branch on values).
+3. Rows with ``lam_i > threshold * s_i`` are guessed active (W), and the projection onto ``{A_W x = b_W}`` is
+   solved exactly in the dual: ``lam_W = G_WW^-1 (A_W y - b_W)`` with ``G = A A^T`` (the active rows
+   gathered first, a batched Cholesky with a 1e-12 ridge, which keeps duplicated or dependent active rows
+   solvable), ``x = y - A_W^T lam_W``.
+4. Certificate: the KKT conditions to ``tol = 1e-9 (1 + max |y|)`` per instance, as the ADMM's polish
+   (``A x <= b + tol``, ``lam >= -tol`` and ``|a_i x - b_i| <= tol`` on W; stationarity holds by
+   construction). A failed guess is corrected ``rounds - 1`` times (once by default: violated rows join
+   W, rows with a negative multiplier leave); instances still uncertified take the next entry of ``schedule`` in more
+   interior-point steps and try again. Those left after the last entry are reported uncertified.
+
+Why interior-point steps for the guess: on the benchmark's 30-row polytope in 12 dimensions with points
+far outside (entries ~ N(0, 2^2)), 7 to 12 rows are active at the projection. Measured while choosing
+(192 points per batch): accelerated projected gradient on the dual had the exact active set for 72 % of
+the points after 50 iterations, and primal-dual active-set corrections from its guess did not settle
+within 12 rounds for 5 % of them; after the 6 interior-point steps of the first attempt the guess is
+certified at once for 91 % and after one correction for 99.1 % (20 batches; the rest certify at the
+second or third attempt).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from dmpc.constraints.chain import _replay
+
+F64 = torch.float64
+INIT_SCALE = 0.2  # start at lam = 0.2 x the largest violation (scale-free; 0.1-0.3 did best of 0.05-1)
+
+
+@dataclass(frozen=True)
+class PolytopeSettings:
+    """Interior-point steps before each exact attempt, corrections per attempt, and the certificate's tolerance."""
+
+    schedule: tuple[int, ...] = (6, 2, 3, 5, 8)
+    rounds: int = 2  # exact solves per attempt (the first guess, then corrections)
+    threshold: float = 10.0  # a row is guessed active when lam > threshold * s
+    tol: float = 1e-9  # KKT tolerance, relative to 1 + max |y| (as AdmmSettings.polish_tol)
+    ridge: float = 1e-12  # added to the diagonal of G_WW (unit rows: G has a unit diagonal)
+
+
+@dataclass
+class PolytopeInfo:
+    """What the last :meth:`PolytopeQP.solve` did (for tests and benchmarks)."""
+
+    inside: int = 0  # instances already in the set (returned unchanged)
+    certified: list[int] = field(default_factory=list)  # instances certified at each attempt
+    uncertified: int = 0  # instances left for the caller
+
+
+@dataclass
+class _Const:
+    A: torch.Tensor  # (m, n)
+    At: torch.Tensor  # (n, m) contiguous
+    AA: torch.Tensor  # (m, n * n): row r is the outer product a_r a_r^T
+    eye: torch.Tensor  # (1, n * n)
+    G: torch.Tensor  # (m, m) = A A^T
+    G1: torch.Tensor  # (m,) = G @ 1 (A x at lam = 1 is A y - G1)
+
+
+class PolytopeQP:
+    """Projection onto ``{x : A x <= b}`` for batches of points sharing A (see the module docstring)."""
+
+    def __init__(self, A: np.ndarray, settings: PolytopeSettings | None = None) -> None:
+        self.A = np.ascontiguousarray(A, dtype=np.float64)
+        if self.A.ndim != 2:
+            raise ValueError("A must be (m, n)")
+        self.settings = settings or PolytopeSettings()
+        self.info = PolytopeInfo()
+        self._consts: dict[str, _Const] = {}
+
+    @property
+    def m(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[1]
+
+    def _const(self, device: torch.device) -> _Const:
+        key = str(device)
+        if key not in self._consts:
+            A = torch.as_tensor(self.A, dtype=F64, device=device)
+            G = A @ A.T
+            self._consts[key] = _Const(A=A, At=A.T.contiguous(), AA=(A[:, :, None] * A[:, None, :]).reshape(self.m, -1),
+                                       eye=torch.eye(self.n, dtype=F64, device=device).reshape(1, -1), G=G,
+                                       G1=G.sum(1))
+        return self._consts[key]
+
+    # -- solve ----------------------------------------------------------------------------------
+    def solve(self, y: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, n) float64 points and (N, m) bounds -> (projections (N, n), certified (N,) bool).
+
+        Uncertified instances come back as ``y``."""
+        s_ = self.settings
+        C = self._const(y.device)
+        info = PolytopeInfo()
+        tol = s_.tol * (1.0 + y.abs().amax(-1, keepdim=True))  # (N, 1)
+        r = torch.addmm(-b, y, C.At)  # A y - b
+        out = y.clone()
+        ok = r.amax(-1, keepdim=True) <= tol
+        info.inside = int(ok.sum())
+        ok = ok.squeeze(-1)
+        pend = torch.nonzero(~ok).squeeze(-1)
+        if pend.numel() < y.shape[0]:
+            yp, rp_y, tp = y[pend], r[pend], tol[pend]
+        else:
+            yp, rp_y, tp = y, r, tol
+        # interior-point start, scaled by each point's largest violation v: lam = c = INIT_SCALE v,
+        # x = y - A^T lam, s = max(b - A x, c); primal residual A x + s - b
+        c = INIT_SCALE * rp_y.amax(-1, keepdim=True)  # > 0: these points are outside
+        w = torch.addcmul(-rp_y, c, C.G1)
+        s = torch.maximum(w, c)
+        res = s - w
+        lam = c.expand_as(s).contiguous()
+        for attempt, steps in enumerate(s_.schedule):
+            if pend.numel() == 0:
+                break
+            args = (s, lam, res, C.A, C.At, C.AA, C.eye)
+            # the first attempt (the whole batch: a recurring signature) replays a trace once hot
+            s, lam, res = _replay(_ipm_steps(steps), *args) if attempt == 0 else _ipm(*args, steps)
+            done = self._attempt(yp, rp_y, lam > s_.threshold * s, tp, C, out, pend)
+            info.certified.append(int(done.sum()))
+            ok[pend[done]] = True
+            keep = ~done
+            pend, yp, rp_y, tp, s, lam, res = (v[keep] for v in (pend, yp, rp_y, tp, s, lam, res))
+        info.uncertified = int(pend.numel())
+        self.info = info
+        return out, ok
+
+    def _attempt(self, y: torch.Tensor, r: torch.Tensor, W: torch.Tensor, tol: torch.Tensor, C: _Const,
+                 out: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """Exact solves from the guess W, corrected ``rounds - 1`` times; certified ones written to ``out[rows]``.
+
+        Returns (len(rows),) bool: certified."""
+        done = torch.zeros(y.shape[0], dtype=torch.bool, device=y.device)
+        sub = torch.arange(y.shape[0], device=y.device)
+        for round_ in range(self.settings.rounds):
+            x, lam, s, good = self._exact(y[sub], r[sub], W, tol[sub], C)
+            hit = sub[good]
+            out[rows[hit]] = x[good]
+            done[hit] = True
+            if round_ + 1 == self.settings.rounds or bool(good.all()):
+                break
+            bad = ~good
+            sub, t = sub[bad], tol[sub][bad]
+            W = (W[bad] & (lam[bad] >= -t)) | (s[bad] > t)
+        return done
+
+    def _exact(self, y: torch.Tensor, r: torch.Tensor, W: torch.Tensor, tol: torch.Tensor,
+               C: _Const) -> tuple[torch.Tensor, ...]:
+        """Projection onto {A_W x = b_W} per instance: (x, lam (N, m), A x - b, KKT certified (N,))."""
+        N = y.shape[0]
+        q = int(W.sum(-1).max()) if N else 0
+        if q == 0:
+            lam = torch.zeros_like(r)
+            x, s = y, r
+        else:
+            idx = W.to(F64).topk(q, dim=-1, sorted=False).indices  # the active rows first, then padding
+            valid = W.gather(1, idx).to(F64)
+            Aq = C.A[idx] * valid[..., None]  # (N, q, n), padding rows zero
+            Gq = Aq @ Aq.mT
+            Gq.diagonal(dim1=-2, dim2=-1).add_(1.0 + self.settings.ridge - valid)  # padding: identity
+            L = torch.linalg.cholesky_ex(Gq)[0]
+            lq = torch.cholesky_solve((r.gather(1, idx) * valid).unsqueeze(-1), L).squeeze(-1)
+            lam = torch.zeros_like(r).scatter_(1, idx, lq)
+            x = y - lam @ C.A
+            s = torch.addmm(r, lam, C.G, alpha=-1.0)  # A x - b
+        viol = torch.where(W, torch.maximum(s.abs(), -lam), s).amax(-1, keepdim=True)
+        return x, lam, s, (viol <= tol).squeeze(-1)
+
+
+def _ipm(s: torch.Tensor, lam: torch.Tensor, res: torch.Tensor, A: torch.Tensor, At: torch.Tensor,
+         AA: torch.Tensor, eye: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``steps`` Mehrotra predictor-corrector steps; (s, lam, primal residual A x + s - b), all (N, m).
+
+    Newton's system with dx = -A^T dlam (dual feasibility kept): (I + A^T D A) dx = -A^T g, D = lam / s,
+    g = D res + rc / s; then ds = -res - A dx and dlam = g + D A dx. After a step of length a the primal
+    residual is (1 - a) res.
+    """
+    N, n = s.shape[0], A.shape[1]
+    for _ in range(steps):
+        D = lam / s
+        L = torch.linalg.cholesky_ex(torch.addmm(eye, D, AA).view(N, n, n))[0]
+        g = torch.addcmul(-lam, D, res)  # affine predictor: rc = -lam s
+        Au = torch.cholesky_solve((g @ A).unsqueeze(-1), L).squeeze(-1) @ At  # -A dx
+        ds = Au - res
+        dl = torch.addcmul(g, D, Au, value=-1.0)
+        a = _max_step(s, ds, lam, dl)
+        mu = (lam * s).mean(-1, keepdim=True)
+        mu_aff = (torch.addcmul(s, a, ds) * torch.addcmul(lam, a, dl)).mean(-1, keepdim=True)
+        g = g + ((mu_aff / mu) ** 3 * mu - ds * dl) / s  # corrector: rc = -lam s + sigma mu - ds_aff dlam_aff
+        Au = torch.cholesky_solve((g @ A).unsqueeze(-1), L).squeeze(-1) @ At
+        ds = Au - res
+        dl = torch.addcmul(g, D, Au, value=-1.0)
+        a = 0.99 * _max_step(s, ds, lam, dl)
+        s = torch.addcmul(s, a, ds)
+        lam = torch.addcmul(lam, a, dl)
+        res = res * (1.0 - a)
+    return s, lam, res
+
+
+_IPM_STEPS: dict[int, Callable[..., tuple[torch.Tensor, ...]]] = {}
+
+
+def _ipm_steps(steps: int) -> Callable[..., tuple[torch.Tensor, ...]]:
+    """:func:`_ipm` with ``steps`` fixed, named by it (the trace cache of :func:`_replay` keys on the name)."""
+    if steps not in _IPM_STEPS:
+        def run(s: torch.Tensor, lam: torch.Tensor, res: torch.Tensor, A: torch.Tensor, At: torch.Tensor,
+                AA: torch.Tensor, eye: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            return _ipm(s, lam, res, A, At, AA, eye, steps)
+
+        run.__name__ = f"polytope_ipm_{steps}"
+        _IPM_STEPS[steps] = run
+    return _IPM_STEPS[steps]
+
+
+def _max_step(s: torch.Tensor, ds: torch.Tensor, lam: torch.Tensor, dl: torch.Tensor) -> torch.Tensor:
+    """(N, 1): the largest a <= 1 with s + a ds >= 0 and lam + a dl >= 0."""
+    return torch.minimum(ds / s, dl / lam).amin(-1, keepdim=True).clamp_max(-1.0).reciprocal().neg()
