@@ -1,4 +1,4 @@
-"""Exact batched projections onto polytopes: an interior-point guess of the active rows, an exact solve, a certificate.
+"""Exact batched projections onto polytopes: a guess of the active rows, an exact solve on them, a KKT certificate.
 
 For N points ``y`` (N, n) and bounds ``b`` (N, m) of one matrix A (m, n; rows of unit norm, as the fast
 projector normalizes them) :class:`PolytopeQP` returns the Euclidean projection of every point onto
@@ -6,11 +6,14 @@ projector normalizes them) :class:`PolytopeQP` returns the Euclidean projection 
 (:class:`~dmpc.constraints.fast_projection.FastProjector` sends them to the batched ADMM). In float64:
 
 1. Points already inside (``A y <= b + tol``) are returned unchanged.
-2. Mehrotra predictor-corrector interior-point steps on ``min 1/2 ||x - y||^2 s.t. A x + s = b, s >= 0``,
-   started at ``lam = 0.2 max_i (a_i y - b_i)`` (scale-free) and kept dual feasible (``x = y - A^T lam``
-   throughout, so only s, lam and the primal residual are carried): one batched Cholesky factor of the
-   n x n matrix ``I + A^T diag(lam / s) A`` and two solves per step, the same number of steps for every
-   instance (no branch on values).
+2. The guess: ``dual_iters`` (30) accelerated projected-gradient steps on the dual
+   ``min_{lam >= 0} 1/2 lam^T G lam - lam^T (A y - b)``, ``G = A A^T`` (one m x m product each), then
+   ``schedule[0]`` (2) Mehrotra predictor-corrector interior-point steps on
+   ``min 1/2 ||x - y||^2 s.t. A x + s = b, s >= 0`` started from them (lam + 0.002 v, s >= 0.01 v, v the
+   point's largest violation: scale-free) and kept dual feasible (``x = y - A^T lam`` throughout, so only
+   s, lam and the primal residual are carried): one batched Cholesky factor of the n x n matrix
+   ``I + A^T diag(lam / s) A`` and two solves per step. Every instance takes the same steps (no branch on
+   values), so the stage is one traced function once its signature is hot.
 3. Rows with ``lam_i > threshold * s_i`` are guessed active (W), and the projection onto ``{A_W x = b_W}`` is
    solved exactly in the dual: ``lam_W = G_WW^-1 (A_W y - b_W)`` with ``G = A A^T`` (the active rows
    gathered first, a batched Cholesky with a 1e-12 ridge, which keeps duplicated or dependent active rows
@@ -18,16 +21,17 @@ projector normalizes them) :class:`PolytopeQP` returns the Euclidean projection 
 4. Certificate: the KKT conditions to ``tol = 1e-9 (1 + max |y|)`` per instance, as the ADMM's polish
    (``A x <= b + tol``, ``lam >= -tol`` and ``|a_i x - b_i| <= tol`` on W; stationarity holds by
    construction). A failed guess is corrected ``rounds - 1`` times (once by default: violated rows join
-   W, rows with a negative multiplier leave); instances still uncertified take the next entry of ``schedule`` in more
-   interior-point steps and try again. Those left after the last entry are reported uncertified.
+   W, rows with a negative multiplier leave); instances still uncertified take the next entry of
+   ``schedule`` in more interior-point steps and try again. Those left after the last entry are reported
+   uncertified.
 
-Why interior-point steps for the guess: on the benchmark's 30-row polytope in 12 dimensions with points
-far outside (entries ~ N(0, 2^2)), 7 to 12 rows are active at the projection. Measured while choosing
-(192 points per batch): accelerated projected gradient on the dual had the exact active set for 72 % of
-the points after 50 iterations, and primal-dual active-set corrections from its guess did not settle
-within 12 rounds for 5 % of them; after the 6 interior-point steps of the first attempt the guess is
-certified at once for 91 % and after one correction for 99.1 % (20 batches; the rest certify at the
-second or third attempt).
+Why both: on the benchmark's 30-row polytope in 12 dimensions with points far outside (entries
+~ N(0, 2^2)), 7 to 12 rows are active at the projection. Measured on 20 batches of 192 points: the
+guess of 30 dual-gradient steps alone is certified by one exact solve for 44 % of the points (100
+steps: 94 %; a step costs about one twentieth of an interior-point step); one interior-point step from
+it raises that to 73 %, two to 84 %, and 97 % after the correction. The rest certify at the second or
+third attempt. Primal-dual active-set corrections alone, from a dual-gradient guess, cycled on some
+points, which is why the correction runs only once before more interior-point steps.
 """
 
 from __future__ import annotations
@@ -41,14 +45,16 @@ import torch
 from dmpc.constraints.chain import _replay
 
 F64 = torch.float64
-INIT_SCALE = 0.2  # start at lam = 0.2 x the largest violation (scale-free; 0.1-0.3 did best of 0.05-1)
+LAM_FLOOR = 0.002  # interior-point start: lam = dual-gradient lam + LAM_FLOOR v,
+S_FLOOR = 0.01  # s = max(b - A x, S_FLOOR v); v = the point's largest violation (scale-free)
 
 
 @dataclass(frozen=True)
 class PolytopeSettings:
     """Interior-point steps before each exact attempt, corrections per attempt, and the certificate's tolerance."""
 
-    schedule: tuple[int, ...] = (6, 2, 3, 5, 8)
+    dual_iters: int = 30  # accelerated projected-gradient steps on the dual before the interior point
+    schedule: tuple[int, ...] = (2, 2, 3, 5, 8)  # interior-point steps before each attempt
     rounds: int = 2  # exact solves per attempt (the first guess, then corrections)
     threshold: float = 10.0  # a row is guessed active when lam > threshold * s
     tol: float = 1e-9  # KKT tolerance, relative to 1 + max |y| (as AdmmSettings.polish_tol)
@@ -71,7 +77,8 @@ class _Const:
     AA: torch.Tensor  # (m, n * n): row r is the outer product a_r a_r^T
     eye: torch.Tensor  # (1, n * n)
     G: torch.Tensor  # (m, m) = A A^T
-    G1: torch.Tensor  # (m,) = G @ 1 (A x at lam = 1 is A y - G1)
+    M: torch.Tensor  # (m, m) = I - G / L, the dual gradient step's matrix (L = largest eigenvalue of G)
+    inv_L: float
 
 
 class PolytopeQP:
@@ -98,9 +105,10 @@ class PolytopeQP:
         if key not in self._consts:
             A = torch.as_tensor(self.A, dtype=F64, device=device)
             G = A @ A.T
+            inv_L = 1.0 / float(np.linalg.eigvalsh(self.A @ self.A.T).max())
             self._consts[key] = _Const(A=A, At=A.T.contiguous(), AA=(A[:, :, None] * A[:, None, :]).reshape(self.m, -1),
                                        eye=torch.eye(self.n, dtype=F64, device=device).reshape(1, -1), G=G,
-                                       G1=G.sum(1))
+                                       M=torch.eye(self.m, dtype=F64, device=device) - inv_L * G, inv_L=inv_L)
         return self._consts[key]
 
     # -- solve ----------------------------------------------------------------------------------
@@ -122,19 +130,15 @@ class PolytopeQP:
             yp, rp_y, tp = y[pend], r[pend], tol[pend]
         else:
             yp, rp_y, tp = y, r, tol
-        # interior-point start, scaled by each point's largest violation v: lam = c = INIT_SCALE v,
-        # x = y - A^T lam, s = max(b - A x, c); primal residual A x + s - b
-        c = INIT_SCALE * rp_y.amax(-1, keepdim=True)  # > 0: these points are outside
-        w = torch.addcmul(-rp_y, c, C.G1)
-        s = torch.maximum(w, c)
-        res = s - w
-        lam = c.expand_as(s).contiguous()
         for attempt, steps in enumerate(s_.schedule):
             if pend.numel() == 0:
                 break
-            args = (s, lam, res, C.A, C.At, C.AA, C.eye)
-            # the first attempt (the whole batch: a recurring signature) replays a trace once hot
-            s, lam, res = _replay(_ipm_steps(steps), *args) if attempt == 0 else _ipm(*args, steps)
+            if attempt == 0:  # the whole batch: a recurring signature, replayed as a trace once hot
+                v = rp_y.amax(-1, keepdim=True)  # > 0: these points are outside
+                s, lam, res = _replay(_first_stage(s_.dual_iters, steps), rp_y, rp_y * C.inv_L, v, C.M, C.G, C.A,
+                                      C.At, C.AA, C.eye)
+            else:
+                s, lam, res = _ipm(s, lam, res, C.A, C.At, C.AA, C.eye, steps)
             done = self._attempt(yp, rp_y, lam > s_.threshold * s, tp, C, out, pend)
             info.certified.append(int(done.sum()))
             ok[pend[done]] = True
@@ -160,7 +164,7 @@ class PolytopeQP:
                 break
             bad = ~good
             sub, t = sub[bad], tol[sub][bad]
-            W = (W[bad] & (lam[bad] >= -t)) | (s[bad] > t)
+            W = (W[bad] & (lam[bad] >= -t)) | (s[bad] > t)  # violated rows join, negative multipliers leave
         return done
 
     def _exact(self, y: torch.Tensor, r: torch.Tensor, W: torch.Tensor, tol: torch.Tensor,
@@ -216,19 +220,36 @@ def _ipm(s: torch.Tensor, lam: torch.Tensor, res: torch.Tensor, A: torch.Tensor,
     return s, lam, res
 
 
-_IPM_STEPS: dict[int, Callable[..., tuple[torch.Tensor, ...]]] = {}
+def _dual_gradient(rL: torch.Tensor, M: torch.Tensor, iters: int) -> torch.Tensor:
+    """(N, m): ``iters`` accelerated projected-gradient (FISTA) steps from 0 on the dual
+    ``min_{lam >= 0} 1/2 lam^T G lam - lam^T r``; ``rL = r / L``, ``M = I - G / L``."""
+    lam = torch.zeros_like(rL)
+    mom, t = lam, 1.0
+    for _ in range(iters):
+        new = torch.addmm(rL, mom, M).clamp_min_(0.0)
+        t_next = (1.0 + (1.0 + 4.0 * t * t) ** 0.5) / 2.0
+        mom = torch.lerp(lam, new, 1.0 + (t - 1.0) / t_next)
+        lam, t = new, t_next
+    return lam
 
 
-def _ipm_steps(steps: int) -> Callable[..., tuple[torch.Tensor, ...]]:
-    """:func:`_ipm` with ``steps`` fixed, named by it (the trace cache of :func:`_replay` keys on the name)."""
-    if steps not in _IPM_STEPS:
-        def run(s: torch.Tensor, lam: torch.Tensor, res: torch.Tensor, A: torch.Tensor, At: torch.Tensor,
-                AA: torch.Tensor, eye: torch.Tensor) -> tuple[torch.Tensor, ...]:
-            return _ipm(s, lam, res, A, At, AA, eye, steps)
+_FIRST_STAGES: dict[tuple[int, int], Callable[..., tuple[torch.Tensor, ...]]] = {}
 
-        run.__name__ = f"polytope_ipm_{steps}"
-        _IPM_STEPS[steps] = run
-    return _IPM_STEPS[steps]
+
+def _first_stage(dual_iters: int, steps: int) -> Callable[..., tuple[torch.Tensor, ...]]:
+    """The first attempt's guess as one function of tensors, named by its step counts (the trace cache of
+    :func:`_replay` keys on the name): dual gradient steps, then the interior point started from them."""
+    if (dual_iters, steps) not in _FIRST_STAGES:
+        def run(r: torch.Tensor, rL: torch.Tensor, v: torch.Tensor, M: torch.Tensor, G: torch.Tensor,
+                A: torch.Tensor, At: torch.Tensor, AA: torch.Tensor, eye: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            lam = _dual_gradient(rL, M, dual_iters) + LAM_FLOOR * v
+            w = torch.addmm(r, lam, G, alpha=-1.0)  # A x - b at x = y - A^T lam
+            s = torch.maximum(-w, S_FLOOR * v)
+            return _ipm(s, lam, w + s, A, At, AA, eye, steps)
+
+        run.__name__ = f"polytope_first_stage_{dual_iters}_{steps}"
+        _FIRST_STAGES[(dual_iters, steps)] = run
+    return _FIRST_STAGES[(dual_iters, steps)]
 
 
 def _max_step(s: torch.Tensor, ds: torch.Tensor, lam: torch.Tensor, dl: torch.Tensor) -> torch.Tensor:
