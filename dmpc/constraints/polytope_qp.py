@@ -153,18 +153,21 @@ class PolytopeQP:
         """Exact solves from the guess W, corrected ``rounds - 1`` times; certified ones written to ``out[rows]``.
 
         Returns (len(rows),) bool: certified."""
-        done = torch.zeros(y.shape[0], dtype=torch.bool, device=y.device)
-        sub = torch.arange(y.shape[0], device=y.device)
-        for round_ in range(self.settings.rounds):
-            x, lam, s, good = self._exact(y[sub], r[sub], W, tol[sub], C)
+        x, lam, s, good = self._exact(y, r, W, tol, C)
+        out[rows[good]] = x[good]
+        done = good.clone()
+        sub = torch.arange(y.shape[0], device=y.device)  # the instances of the last solve
+        for _ in range(self.settings.rounds - 1):
+            if bool(good.all()):
+                break
+            bad = ~good
+            sub = sub[bad]
+            t = tol[sub]
+            W = (W[bad] & (lam[bad] >= -t)) | (s[bad] > t)  # violated rows join, negative multipliers leave
+            x, lam, s, good = self._exact(y[sub], r[sub], W, t, C)
             hit = sub[good]
             out[rows[hit]] = x[good]
             done[hit] = True
-            if round_ + 1 == self.settings.rounds or bool(good.all()):
-                break
-            bad = ~good
-            sub, t = sub[bad], tol[sub][bad]
-            W = (W[bad] & (lam[bad] >= -t)) | (s[bad] > t)  # violated rows join, negative multipliers leave
         return done
 
     def _exact(self, y: torch.Tensor, r: torch.Tensor, W: torch.Tensor, tol: torch.Tensor,
