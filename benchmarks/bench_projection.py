@@ -17,8 +17,8 @@ candidates violate the set with many constraints active); the first call of each
 compilation, factorizations) is an untimed warm-up. Times are p50 of the calling thread's CPU time
 (``time.thread_time``: on a shared machine it leaves out time lost to other processes; with one
 torch thread it is the work done) and p50 wall time. Ratios from the same run: fast / exact, new /
-old (the old fast path: every set with rows through the batched ADMM, as before the chain and clamp
-solvers; closed forms are unchanged, shown as "="), and fast / GEMM (the time of one 256^3 float32
+old (the old fast path: every set with rows through the batched ADMM, as before the chain, clamp and
+polytope solvers; closed forms are unchanged, shown as "="), and fast / GEMM (the time of one 256^3 float32
 matmul measured at start, so rows compare across machines). Errors: the largest |fast - exact| over
 the inputs both paths saw, and the largest violation of the fast outputs. The exact path is timed up
 to ``--exact-max-batch`` (64): cvxpy's compilation of the stacked 2-ball problem took 10 s and
