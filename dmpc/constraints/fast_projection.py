@@ -17,8 +17,8 @@ between them. Each stack is solved by the cheapest exact method its structure al
   rate limit, a box with a rate, or both on the same element): the dynamic programme of
   :mod:`dmpc.constraints.chain`, exact in n steps;
 * inequality rows on a few entries (a polytope on some elements at each step, alone or with boxes on
-  them): :class:`~dmpc.constraints.polytope_qp.PolytopeQP` (interior-point guess of the active rows, exact
-  solve, KKT certificate), the instances it does not certify through the ADMM below;
+  them): :class:`~dmpc.constraints.polytope_qp.PolytopeQP` (a guess of the active rows, an exact solve on
+  them, a KKT certificate), the instances it does not certify through the ADMM below;
 * anything else (balls, equalities, sets coupled across many entries): a
   :class:`~dmpc.constraints.admm.BatchedADMM` with polishing.
 

@@ -143,7 +143,7 @@ class PolytopeQP:
             info.certified.append(int(done.sum()))
             ok[pend[done]] = True
             keep = ~done
-            pend, yp, rp_y, tp, s, lam, res = (v[keep] for v in (pend, yp, rp_y, tp, s, lam, res))
+            pend, yp, rp_y, tp, s, lam, res = (t[keep] for t in (pend, yp, rp_y, tp, s, lam, res))
         info.uncertified = int(pend.numel())
         self.info = info
         return out, ok
