@@ -6,15 +6,17 @@
 #   bash scripts/reproduce_checkpoint.sh small   # dmpc/assets/go2_walk_small: width 64, 8,000 steps
 #                                                #   (the real-time prior; ~16 min training on 2 shared cores)
 #   bash scripts/reproduce_checkpoint.sh finetuned   # dmpc/assets/go2_walk_finetuned: the shipped go2_walk
-#                                                #   finetuned under domain randomization (~20 s collection,
-#                                                #   ~9 min finetuning on 2 shared cores)
+#                                                #   finetuned under domain randomization (~1 min collection,
+#                                                #   ~17 min finetuning on 2 shared cores)
 #   bash scripts/reproduce_checkpoint.sh policy      # dmpc/assets/go2_walk_policy: the Diffusion Policy baseline
 #                                                #   (Table I's first column) on the same demonstrations
-# The shipped priors come out bit-identical at commit 9741904 (before the privileged demonstrator and
-# the paper's friction semantics); later commits collect the new demonstrator's data: `default` then
-# trains a prior that walks with other numbers (walk E_v 22.4 %, 107.6 J/m), while `finetuned`
-# collapses in its second iteration (docs/neural-rewards-and-finetuning.md, Limits). For the shipped
-# files, run this script from a checkout of 9741904.
+# The shipped go2_walk, go2_walk_small and go2_walk_policy come out bit-identical at commit 9741904
+# (before the privileged demonstrator and the paper's friction semantics); later commits collect the
+# new demonstrator's data, on which `default` trains a prior that walks with other numbers (walk E_v
+# 22.4 %, 107.6 J/m). `finetuned` collects its randomized replay data with the demonstrator's
+# privileged inputs hidden (--privileged 0: with them the finetuning collapses in its second
+# iteration, docs/neural-rewards-and-finetuning.md, Limits); the result is not the shipped
+# go2_walk_finetuned (made at 9741904) but the one measured there as "Table II with the fix".
 # Pass STEPS=... to train longer. A killed run continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,12 +30,13 @@ case "$VARIANT" in
 esac
 if [ "$VARIANT" = finetuned ]; then
   # randomized demonstrations for the replay mix, then reward-weighted finetuning of go2_walk
-  dmpc collect --out data/go2_dr.h5 --episodes 160 --seconds 10 --workers 2 --seed 7 --vx 0.3,1.0 \
-    --vy 0,0 --yaw 0,0 --randomize 1.0 --schedule-fraction 0 --stand-fraction 0 --push-fraction 0 --resume
+  dmpc collect --out data/go2_dr_nominal_demo.h5 --episodes 160 --seconds 10 --workers 2 --seed 7 --vx 0.3,1.0 \
+    --vy 0,0 --yaw 0,0 --randomize 1.0 --privileged 0 --schedule-fraction 0 --stand-fraction 0 --push-fraction 0 \
+    --resume
   RESUME=""
   [ -f "runs/finetune/$NAME/finetune_state.safetensors" ] && RESUME="--resume"
   dmpc finetune --checkpoint dmpc/assets/go2_walk --task tasks/walk.yaml --out "runs/finetune/$NAME" \
-    --iterations 20 --envs 32 --rollout-seconds 5 --dataset data/go2_dr.h5 --mix-ratio 0.5 \
+    --iterations 40 --envs 32 --rollout-seconds 5 --dataset data/go2_dr_nominal_demo.h5 --mix-ratio 0.5 \
     --max-normalized 20 --steps-per-iteration 100 --temperature 1.0 --top-k 32 --lr 1e-4 \
     --fall-penalty 2.0 --fall-window 100 --no-progress $RESUME \
     env.command.mode=random '+env.command.vx=[0.3,1.1]' '+env.command.vy=[0.0,0.0]' '+env.command.yaw=[0.0,0.0]'
