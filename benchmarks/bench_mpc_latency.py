@@ -139,7 +139,7 @@ def toy_setup(args: argparse.Namespace, device: torch.device) -> Setup:
     H, E, N = args.horizon, args.envs, args.candidates
     layout = point_mass_layout()
     torch.manual_seed(args.seed)
-    data = generate_dataset(num_episodes=256, length=48, horizon=H + 1, stride=2, seed=args.seed)
+    data = generate_dataset(num_episodes=256, length=48, window=H + 1, stride=2, seed=args.seed)
     wrapper = DenoiserWrapper(MLPDenoiser(H + 1, layout.dim, hidden=args.hidden, depth=2, emb_dim=32),
                               Normalizer.fit(data)).to(device)
     train = DDPMScheduler(args.steps)

@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     device = torch.device(args.device)
     torch.manual_seed(args.seed)
     layout = point_mass_layout()
-    data = generate_dataset(num_episodes=128, length=64, horizon=H, seed=args.seed).to(device)
+    data = generate_dataset(num_episodes=128, length=64, window=H, seed=args.seed).to(device)
     wrapper = DenoiserWrapper(MLPDenoiser(H, layout.dim, hidden=128, depth=2), Normalizer.fit(data)).to(device)
     if args.train_steps > 0:
         fit(wrapper, DDPMScheduler(10), data, steps=args.train_steps, batch_size=256, lr=3e-3,

@@ -76,7 +76,7 @@ def point_mass_prior(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from dmpc.robots.point_mass import generate_dataset, point_mass_layout
 
     out = tmp_path_factory.mktemp("pm") / "ckpt"
-    windows = generate_dataset(num_episodes=32, length=24, horizon=12, stride=4, seed=0)
+    windows = generate_dataset(num_episodes=32, length=24, window=12, stride=4, seed=0)
     cfg = TrainConfig(out=str(out), horizon=11, steps=40, batch_size=64, warmup_steps=2, save_every=40,
                       val_every=40, log_every=20, model="unet",
                       model_kwargs={"channels": 8, "channel_mults": [1, 2], "groups": 4, "emb_dim": 8})

@@ -497,7 +497,7 @@ def toy_model() -> ToyModel:
         with torch.random.fork_rng():
             torch.manual_seed(0)
             layout = point_mass_layout()
-            data = generate_dataset(num_episodes=256, length=48, horizon=H_TOY + 1, stride=2, seed=0)
+            data = generate_dataset(num_episodes=256, length=48, window=H_TOY + 1, stride=2, seed=0)
             wrapper = DenoiserWrapper(MLPDenoiser(H_TOY + 1, layout.dim, hidden=96, depth=2, emb_dim=32),
                                       Normalizer.fit(data))
             scheduler = DDPMScheduler(10)

@@ -100,7 +100,7 @@ def toy() -> Iterator[Toy]:
     torch.set_num_threads(1)  # tiny matrices: one thread is fastest and does not fight other processes
     torch.manual_seed(0)
     layout = point_mass_layout()
-    data = generate_dataset(num_episodes=256, length=64, horizon=H, stride=2, seed=0)
+    data = generate_dataset(num_episodes=256, length=64, window=H, stride=2, seed=0)
     wrapper = DenoiserWrapper(MLPDenoiser(H, layout.dim, hidden=128, depth=2), Normalizer.fit(data))
     losses = fit(wrapper, DDPMScheduler(K), data, steps=800, batch_size=256, lr=3e-3,
                  cond_idx=layout.indices("state"), generator=torch.Generator().manual_seed(0))

@@ -26,16 +26,16 @@ def test_step_is_semi_implicit_euler_with_drag_and_force_limit() -> None:
 
 
 def test_dataset_windows_follow_the_dynamics_exactly() -> None:
-    d = generate_dataset(num_episodes=16, length=30, horizon=10, stride=2, seed=1)
+    d = generate_dataset(num_episodes=16, length=30, window=10, stride=2, seed=1)
     assert d.shape == (16 * ((30 - 10) // 2 + 1), 10, 6)
     assert float(PointMass().dynamics_residual(d).max()) < 1e-6
     assert float(d[..., 4:].abs().max()) <= 3.0
 
 
 def test_dataset_is_seeded_and_diverse() -> None:
-    a = generate_dataset(num_episodes=64, length=40, horizon=8, seed=3)
-    assert torch.equal(a, generate_dataset(num_episodes=64, length=40, horizon=8, seed=3))
-    assert not torch.equal(a, generate_dataset(num_episodes=64, length=40, horizon=8, seed=4))
+    a = generate_dataset(num_episodes=64, length=40, window=8, seed=3)
+    assert torch.equal(a, generate_dataset(num_episodes=64, length=40, window=8, seed=3))
+    assert not torch.equal(a, generate_dataset(num_episodes=64, length=40, window=8, seed=4))
     pos, vel, force = a[..., :2], a[..., 2:4], a[..., 4:]
     assert float(pos.amin()) < -0.8 and float(pos.amax()) > 0.8  # covers the arena
     assert bool((vel.flatten(0, 1).std(0) > 0.3).all()) and bool((force.flatten(0, 1).std(0) > 0.5).all())
@@ -68,3 +68,13 @@ def test_make_windows_length_keyword_and_its_deprecated_name() -> None:
         make_windows(ep, length=3, horizon=3)
     with pytest.raises(TypeError, match="got both length="):
         make_windows(ep, 3, horizon=3)
+
+
+def test_generate_dataset_window_keyword_and_its_deprecated_name() -> None:
+    """generate_dataset's window rows are ``window=`` (``length=`` is the episode's steps); ``horizon=`` warns."""
+    new = generate_dataset(num_episodes=4, length=20, window=5, seed=2)
+    assert new.shape[1:] == (5, 6)
+    with pytest.warns(DeprecationWarning, match=r"generate_dataset\(\): the keyword horizon= is deprecated.*window="):
+        assert torch.equal(generate_dataset(num_episodes=4, length=20, horizon=5, seed=2), new)
+    with pytest.raises(TypeError, match="got both window= and its deprecated name horizon="):
+        generate_dataset(num_episodes=4, length=20, window=5, horizon=5)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import torch
 
-from dmpc.deprecation import length_was_horizon
+from dmpc.deprecation import length_was_horizon, renamed_keyword
 from dmpc.errors import DmpcError
 from dmpc.layout import Field, Layout
 
@@ -116,11 +116,12 @@ def make_windows(episodes: torch.Tensor, length: int, stride: int = 1) -> torch.
     return win.permute(0, 1, 3, 2).reshape(-1, length, episodes.shape[2]).contiguous()
 
 
-def generate_dataset(num_episodes: int = 256, length: int = 64, horizon: int = 10, stride: int = 2,
+@renamed_keyword("horizon", "window", "the rows of each window: L = H + 1 for a planning horizon H")
+def generate_dataset(num_episodes: int = 256, length: int = 64, window: int = 10, stride: int = 2,
                      seed: int = 0, device: torch.device | str = "cpu",
                      system: PointMass | None = None) -> torch.Tensor:
-    """Seeded (N, horizon, 6) windows of scripted point-mass episodes, physical units."""
+    """Seeded (N, window, 6) windows of scripted point-mass episodes of ``length`` steps, physical units."""
     system = system or PointMass()
     gen = torch.Generator(device=device).manual_seed(seed)
     episodes = system.generate_episodes(num_episodes, length, gen, device)
-    return make_windows(episodes, horizon, stride)
+    return make_windows(episodes, window, stride)
