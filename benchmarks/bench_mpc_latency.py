@@ -247,21 +247,21 @@ def gemm_gflops(device: torch.device, repeats: int = 200) -> float:
     return 2 * GEMM_N**3 / float(np.median(times)) / 1e9
 
 
-def forward_flops(model: torch.nn.Module, batch: int, horizon: int, dim: int, device: torch.device) -> int:
+def forward_flops(model: torch.nn.Module, batch: int, length: int, dim: int, device: torch.device) -> int:
     """FLOPs of one model forward at ``batch`` (torch's FlopCounterMode: matmuls, convolutions, attention)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     eager = getattr(model, "eager", model)
-    x = torch.randn(batch, horizon, dim, device=device)
+    x = torch.randn(batch, length, dim, device=device)
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         eager(x, torch.ones(batch, dtype=torch.long, device=device))
     return int(counter.get_total_flops())
 
 
-def forward_ms(model: torch.nn.Module, batch: int, horizon: int, dim: int, device: torch.device,
+def forward_ms(model: torch.nn.Module, batch: int, length: int, dim: int, device: torch.device,
                repeats: int = 100) -> float:
     """Median wall ms of one forward of ``model`` (the planner's own path, compiled or not) at ``batch``."""
-    x = torch.randn(batch, horizon, dim, device=device)
+    x = torch.randn(batch, length, dim, device=device)
     k = torch.full((batch,), 5, dtype=torch.long, device=device)
     times = []
     with torch.no_grad():

@@ -67,7 +67,7 @@ class PointMass:
         return torch.stack(rows, dim=1)
 
     def dynamics_residual(self, traj: torch.Tensor) -> torch.Tensor:
-        """(B, H, 6) -> (B, H-1): || s_{t+1} - f(s_t, a_t) || per transition (0 for real data)."""
+        """(B, L, 6) -> (B, L-1): || s_{t+1} - f(s_t, a_t) || per transition (0 for real data)."""
         s, a = traj[..., :4], traj[..., 4:6]
         pred = self.step(s[:, :-1].reshape(-1, 4), a[:, :-1].reshape(-1, 2)).view(traj.shape[0], -1, 4)
         return (s[:, 1:] - pred).norm(dim=-1)
