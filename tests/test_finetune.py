@@ -107,7 +107,7 @@ def test_realized_returns_hand_computed() -> None:
 
 
 def test_command_advantage_hand_computed() -> None:
-    """Each window's return minus the mean return of its command cell; top-K then keeps every command."""
+    """Each window's return minus the mean return of its command cell, the cells and means shared by the pools."""
     from dmpc.io.windows import WindowSet
 
     rows = torch.zeros((6, LAYOUT.dim))
@@ -115,7 +115,7 @@ def test_command_advantage_hand_computed() -> None:
     rows[:, 8] = torch.tensor([0.0, 0.0, 0.0, 0.0, 1.0, 0.0])  # yaw: one backward window also turns
     returns = torch.tensor([1.6, 1.4, 1.5, 0.3, 0.1, 0.5])
     ws = WindowSet(rows, torch.arange(6), 1, returns=returns)
-    adv = ft.command_advantage(ws, LAYOUT, 2)
+    (adv,) = ft.command_advantage([ws], LAYOUT, 2)
     # cells (2 bins per component over [min, max]): vx forward / backward; yaw 0 / 1; vy constant
     assert adv.returns.tolist() == pytest.approx([0.1, -0.1, 0.0, -0.1, 0.0, 0.1], abs=1e-6)
     assert adv.rows is ws.rows and adv.starts is ws.starts and ws.returns is returns  # nothing else changes
@@ -123,10 +123,19 @@ def test_command_advantage_hand_computed() -> None:
     assert set(torch.topk(returns, 3).indices.tolist()) == {0, 1, 2}
     kept = reward_weights(adv.returns, 1.0, 3).nonzero().flatten().tolist()
     assert {0, 5} <= set(kept)
-    assert ft.command_advantage(ws, LAYOUT, 1).returns.tolist() == pytest.approx((returns - returns.mean()).tolist(),
-                                                                              abs=1e-6)
+    (one,) = ft.command_advantage([ws], LAYOUT, 1)
+    assert one.returns.tolist() == pytest.approx((returns - returns.mean()).tolist(), abs=1e-6)
+    # two pools share the cells and their means: a demonstration keeps its lead over a rollout of its command
+    demo = WindowSet(rows[:1].clone(), torch.arange(1), 1, returns=torch.tensor([2.5]))  # forward, yaw 0
+    pooled, pooled_demo = ft.command_advantage([ws, demo], LAYOUT, 2)
+    forward_mean = (1.6 + 1.4 + 1.5 + 2.5) / 4
+    assert pooled_demo.returns.tolist() == pytest.approx([2.5 - forward_mean], abs=1e-6)
+    assert pooled.returns[:3].tolist() == pytest.approx([r - forward_mean for r in (1.6, 1.4, 1.5)], abs=1e-6)
+    assert pooled.returns[3:].tolist() == pytest.approx(adv.returns[3:].tolist(), abs=1e-6)
+    empty = WindowSet(rows[:0], torch.arange(0), 1, returns=torch.zeros(0))
+    assert ft.command_advantage([empty], LAYOUT, 2)[0] is empty
     with pytest.raises(DmpcError, match="no 'command' field"):
-        ft.command_advantage(ws, Layout((Field("x", 2), Field("a", 1, "action"))), 2)
+        ft.command_advantage([ws], Layout((Field("x", 2), Field("a", 1, "action"))), 2)
 
 
 def test_replay_buffer_keeps_the_newest_windows() -> None:
@@ -321,15 +330,15 @@ def test_several_datasets_share_the_dataset_part_of_each_minibatch(prior: Path, 
         _cfg(prior, tmp_path / "none", dataset=[], mix_ratio=0.5)
 
 
-def test_command_bins_weigh_each_pool_by_its_advantage(prior: Path, tmp_path: Path,
-                                                       monkeypatch: pytest.MonkeyPatch) -> None:
-    """With command_bins the buffer and dataset windows reach training with per-cell mean 0 returns."""
-    pools: list[ft.WindowSet] = []
+def test_command_bins_reach_training_as_shared_cell_advantages(prior: Path, tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """With command_bins the buffer and dataset windows reach training with cell means 0 over both pools."""
+    pools: list[list[ft.WindowSet]] = []
     real_train = ft._Finetune._train
 
-    def spy(self: Any, windows: ft.WindowSet, view: Any) -> Any:
-        pools.extend([windows, *self.data])
-        return real_train(self, windows, view)
+    def spy(self: Any, windows: ft.WindowSet, datasets: list[ft.WindowSet], view: Any) -> Any:
+        pools.append([windows, *datasets])
+        return real_train(self, windows, datasets, view)
 
     monkeypatch.setattr(ft._Finetune, "_train", spy)
     data = tmp_path / "demo.h5"
@@ -339,8 +348,9 @@ def test_command_bins_weigh_each_pool_by_its_advantage(prior: Path, tmp_path: Pa
     finetune(_cfg(prior, tmp_path / "adv", command_bins=3, dataset=str(data), mix_ratio=0.5))
     from dmpc.robots.go2 import layout
 
-    for ws in pools:
-        raw = ft.command_advantage(ws, layout(), 3)  # applying it again changes nothing: the cell means are 0
-        torch.testing.assert_close(raw.returns, ws.returns, atol=1e-6, rtol=0)
+    assert len(pools) == 1 and len(pools[0]) == 2
+    again = ft.command_advantage(pools[0], layout(), 3)  # applying it again changes nothing: the cell means are 0
+    for before, after in zip(pools[0], again, strict=True):
+        torch.testing.assert_close(after.returns, before.returns, atol=1e-6, rtol=0)
     with pytest.raises(DmpcError, match="command_bins"):
         _cfg(prior, tmp_path / "bad", command_bins=-1)

@@ -25,8 +25,8 @@ Each iteration:
    (:func:`dmpc.diffusion.training.x0_loss` with per-window weights): in every minibatch of
    ``batch_size`` windows, ``w = exp(R_r / T)``, all but the ``top_k`` largest set to 0, divided by
    their mean (:func:`reward_weights`). With ``command_bins`` > 0, R_r is replaced by its advantage
-   over the windows of the same command (:func:`command_advantage`), so a backward or turning
-   window competes with windows of its own command, not with forward walking's higher returns.
+   over the replay and dataset windows of the same command cell (:func:`command_advantage`), so a
+   backward or turning window competes with windows of its own command, not with forward walking's.
 5. **Save** (atomically) ``finetune_state.safetensors`` -- weights, EMA (when ``ema_decay``), AdamW
    moments, normalizer, the replay buffer, and in its header the iteration count, the config and the
    return history -- then a loadable ``checkpoint.json`` + ``checkpoint.safetensors`` (``dmpc run`` it
@@ -297,29 +297,36 @@ def cut_windows(rows: torch.Tensor, seg_len: torch.Tensor, seg_fell: torch.Tenso
     return WindowSet(rows, st, length, returns=ret.to(torch.float32), fell=fl)
 
 
-def command_advantage(ws: WindowSet, layout: Layout, bins: int, field: str = "command") -> WindowSet:
-    """``ws`` with each window's return R_r replaced by R_r minus the mean R_r of its command's cell.
+def command_advantage(pools: list[WindowSet], layout: Layout, bins: int, field: str = "command") -> list[WindowSet]:
+    """Each pool with every window's return R_r replaced by R_r minus the mean R_r of its command's cell.
 
-    A window's command is ``field`` at its first row; each component is cut into ``bins`` equal-width
-    intervals between its smallest and largest value in ``ws`` (a constant component is one interval),
-    and the cells are the products of those intervals. Every cell's advantages then average 0.
+    The cells are shared by all ``pools`` (the replay buffer and the datasets) and so are their means:
+    a demonstration still outranks a rollout of the same command, but a backward or turning window
+    no longer competes with forward walking's higher returns. A window's command is ``field`` at its
+    first row; each component is cut into ``bins`` equal-width intervals between its smallest and
+    largest value over all pools (a constant component is one interval), the cells are the products
+    of those intervals, and over all pools every cell's advantages average 0.
     """
     if bins < 1:
         raise DmpcError(f"command_bins: must be >= 1 here, got {bins}")
     if field not in layout.names:
         raise DmpcError(f"command_bins: the layout has no '{field}' field to bin; fields: {', '.join(layout.names)}")
-    if ws.returns is None or ws.num_windows == 0:
-        return ws
-    cmd = ws.rows[ws.starts][:, layout.slice(field)].to(torch.float64)  # (N, C)
+    scored = [ws for ws in pools if ws.returns is not None and ws.num_windows]
+    if not scored:
+        return pools
+    cmd = torch.cat([ws.rows[ws.starts][:, layout.slice(field)] for ws in scored]).to(torch.float64)  # (N, C)
+    r = torch.cat([ws.returns for ws in scored]).to(torch.float64)  # (N,)
     lo, hi = cmd.min(0).values, cmd.max(0).values
     width = (hi - lo).clamp_min(1e-12)
     idx = ((cmd - lo) / width * bins).floor().clamp(0, bins - 1).to(torch.long)  # (N, C), the max in the last bin
-    cell = (idx * (bins ** torch.arange(cmd.shape[1]))).sum(1)  # (N,) one id per cell
-    _, cell = torch.unique(cell, return_inverse=True)
-    r = ws.returns.to(torch.float64)
+    _, cell = torch.unique((idx * (bins ** torch.arange(cmd.shape[1]))).sum(1), return_inverse=True)
     mean = torch.zeros(int(cell.max()) + 1, dtype=torch.float64).index_add_(0, cell, r)
-    mean = mean / torch.bincount(cell).to(torch.float64)
-    return replace(ws, returns=(r - mean[cell]).to(ws.returns.dtype))
+    adv = r - (mean / torch.bincount(cell).to(torch.float64))[cell]
+    out, parts = [], iter(adv.split([ws.num_windows for ws in scored]))
+    for ws in pools:
+        keep = ws.returns is not None and ws.num_windows
+        out.append(replace(ws, returns=next(parts).to(ws.returns.dtype)) if keep else ws)  # type: ignore[union-attr]
+    return out
 
 
 def windows_in_range(ws: WindowSet, normalizer: Normalizer, limit: float | None) -> WindowSet:
@@ -505,8 +512,7 @@ class _Finetune:
         self.buffer = ReplayBuffer(self.H + 1, cfg.window_stride, cfg.buffer_size, self.layout.dim)
         if cfg.command_bins and "command" not in self.layout.names:
             raise DmpcError(f"command_bins: the {spec.robot} layout has no 'command' field to bin; set it to 0")
-        self.data = [self._weighted(dataset_windows(p, self.H + 1, self.layout, self.returns_spec))
-                     for p in cfg.datasets]
+        self.data = [dataset_windows(p, self.H + 1, self.layout, self.returns_spec) for p in cfg.datasets]
         self.iteration = 0
         self.history: list[dict[str, Any]] = []
         self.env_steps_total = 0
@@ -602,7 +608,7 @@ class _Finetune:
         windows = self._in_range(self.buffer.windows(self.returns_spec, self.layout))
         t1 = time.perf_counter()
         view.reset(self.phase_bar, total=cfg.steps_per_iteration, description="train")
-        loss = self._train(self._weighted(windows), view)
+        loss = self._train(*self._weighted(windows), view)
         self.env_steps_total += ro.env_steps
         lengths = [len(r) for r, _ in ro.segments]
         entry = {
@@ -642,20 +648,24 @@ class _Finetune:
     def _in_range(self, ws: WindowSet) -> WindowSet:
         return windows_in_range(ws, self.wrapper.normalizer, self.cfg.max_normalized)
 
-    def _weighted(self, ws: WindowSet) -> WindowSet:
-        """``ws`` with the returns the training weights are made of (advantages with ``command_bins``)."""
-        return command_advantage(ws, self.layout, self.cfg.command_bins) if self.cfg.command_bins else ws
+    def _weighted(self, windows: WindowSet) -> tuple[WindowSet, list[WindowSet]]:
+        """The replay windows and the datasets' with the returns the training weights are made of
+        (advantages over shared command cells with ``command_bins``, else as scored)."""
+        if not self.cfg.command_bins:
+            return windows, self.data
+        buffer, *data = command_advantage([windows, *self.data], self.layout, self.cfg.command_bins)
+        return buffer, data
 
-    def _train(self, windows: WindowSet, view: ProgressView) -> float | None:
+    def _train(self, windows: WindowSet, datasets: list[WindowSet], view: ProgressView) -> float | None:
         cfg, dev = self.cfg, self.device
-        n_ds = int(round(cfg.mix_ratio * cfg.batch_size)) if self.data else 0
+        n_ds = int(round(cfg.mix_ratio * cfg.batch_size)) if datasets else 0
         n_buf = cfg.batch_size - n_ds
         if windows.num_windows == 0:
-            if not self.data:
+            if not datasets:
                 return None  # nothing to learn from yet (every rollout shorter than a window)
             n_ds, n_buf = cfg.batch_size, 0
         # the dataset share of a minibatch, split evenly among the datasets (the first ones take the remainder)
-        k = len(self.data)
+        k = len(datasets)
         n_each = [n_ds // k + (i < n_ds % k) for i in range(k)]
         gen = torch.Generator(device="cpu").manual_seed(_iteration_seed(cfg.seed, self.iteration, 3))
         noise_gen = torch.Generator(device=dev).manual_seed(_iteration_seed(cfg.seed, self.iteration, 4))
@@ -669,7 +679,7 @@ class _Finetune:
                 idx = torch.randint(0, windows.num_windows, (n_buf,), generator=gen)
                 parts.append(windows.gather(idx))
                 rets.append(windows.returns[idx])
-            for data, n in zip(self.data, n_each, strict=True):
+            for data, n in zip(datasets, n_each, strict=True):
                 if n:
                     idx = torch.randint(0, data.num_windows, (n,), generator=gen)
                     parts.append(data.gather(idx))
