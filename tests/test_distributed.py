@@ -217,7 +217,7 @@ def test_two_process_finetune_shares_rollouts_and_its_update_equals_one_process(
     run = ft._Finetune(ft.FinetuneConfig(checkpoint=str(work / "prior"), out=str(work / "F1"), **FINETUNE))
     try:
         run.buffer.load_tensors(state)
-        run._train(run._in_range(run.buffer.windows(run.returns_spec, run.layout)), ProgressView(False))
+        run._train(*run._weighted(run._in_range(run.buffer.windows(run.returns_spec, run.layout))), ProgressView(False))
         one = {f"model.{k}": v for k, v in run.model.state_dict().items()}
     finally:
         run.close()
