@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from dmpc.constraints.cones import ball_norm, project_ball
+from dmpc.constraints.matrix_solver import MatrixSolver
 
 
 @dataclass(frozen=True)
@@ -126,7 +127,7 @@ class _Warm:
 
 
 @dataclass
-class BatchedADMM:
+class BatchedADMM(MatrixSolver[_Const]):
     """Projection onto {x : A x in K} for batches of points sharing A and the cone structure."""
 
     A: np.ndarray  # (m, n) float64
@@ -147,37 +148,25 @@ class BatchedADMM:
         self.x_form = self.m > 2 * self.n  # tall A: iterate through x (2mn) rather than z (m^2)
         self.dense = np.count_nonzero(self.A) > 0.2 * self.A.size  # how the polish forms A^T W A
 
-    @property
-    def m(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def n(self) -> int:
-        return self.A.shape[1]
-
     # -- cached device constants ----------------------------------------------------------------
-    def _const(self, device: torch.device) -> _Const:
-        key = str(device)
-        if key not in self._consts:
-            def t(a: np.ndarray, dtype: torch.dtype = torch.float64) -> torch.Tensor:
-                return torch.as_tensor(a, dtype=dtype, device=device)
-            r, j = np.nonzero(self.A)
-            # every ordered pair (j1, j2) of nonzeros in the same row
-            starts = np.searchsorted(r, np.arange(self.m))
-            counts = np.bincount(r, minlength=self.m)
-            pr, pi, pj = [], [], []
-            for row in range(self.m):
-                cols = j[starts[row]:starts[row] + counts[row]]
-                pr.append(np.full(cols.size ** 2, row))
-                pi.append(np.repeat(cols, cols.size))
-                pj.append(np.tile(cols, cols.size))
-            pr_a, pi_a, pj_a = (np.concatenate(v) if v else np.zeros(0, int) for v in (pr, pi, pj))
-            self._consts[key] = _Const(
-                A=t(self.A), eq=t(self.eq, torch.bool),
-                ball_idx=[t(ball.rows, torch.long) for ball in self.balls],
-                pair_row=t(pr_a, torch.long), pair_pos=t(pi_a * self.n + pj_a, torch.long),
-                pair_val=t(self.A[pr_a, pi_a] * self.A[pr_a, pj_a]))
-        return self._consts[key]
+    def _build_const(self, device: torch.device) -> _Const:
+        def t(a: np.ndarray, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+            return torch.as_tensor(a, dtype=dtype, device=device)
+        r, j = np.nonzero(self.A)
+        # every ordered pair (j1, j2) of nonzeros in the same row
+        starts = np.searchsorted(r, np.arange(self.m))
+        counts = np.bincount(r, minlength=self.m)
+        pr, pi, pj = [], [], []
+        for row in range(self.m):
+            cols = j[starts[row]:starts[row] + counts[row]]
+            pr.append(np.full(cols.size ** 2, row))
+            pi.append(np.repeat(cols, cols.size))
+            pj.append(np.tile(cols, cols.size))
+        pr_a, pi_a, pj_a = (np.concatenate(v) if v else np.zeros(0, int) for v in (pr, pi, pj))
+        return _Const(A=t(self.A), eq=t(self.eq, torch.bool),
+                      ball_idx=[t(ball.rows, torch.long) for ball in self.balls],
+                      pair_row=t(pr_a, torch.long), pair_pos=t(pi_a * self.n + pj_a, torch.long),
+                      pair_val=t(self.A[pr_a, pi_a] * self.A[pr_a, pj_a]))
 
     def _factor(self, device: torch.device, level: int) -> _Factor:
         key = (str(device), level)

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from dmpc.constraints.chain import _replay
+from dmpc.constraints.matrix_solver import MatrixSolver
 
 F64 = torch.float64
 LAM_FLOOR = 0.002  # interior-point start: lam = dual-gradient lam + LAM_FLOOR v,
@@ -81,7 +82,7 @@ class _Const:
     inv_L: float
 
 
-class PolytopeQP:
+class PolytopeQP(MatrixSolver[_Const]):
     """Projection onto ``{x : A x <= b}`` for batches of points sharing A (see the module docstring)."""
 
     def __init__(self, A: np.ndarray, settings: PolytopeSettings | None = None) -> None:
@@ -92,24 +93,13 @@ class PolytopeQP:
         self.info = PolytopeInfo()
         self._consts: dict[str, _Const] = {}
 
-    @property
-    def m(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def n(self) -> int:
-        return self.A.shape[1]
-
-    def _const(self, device: torch.device) -> _Const:
-        key = str(device)
-        if key not in self._consts:
-            A = torch.as_tensor(self.A, dtype=F64, device=device)
-            G = A @ A.T
-            inv_L = 1.0 / float(np.linalg.eigvalsh(self.A @ self.A.T).max())
-            self._consts[key] = _Const(A=A, At=A.T.contiguous(), AA=(A[:, :, None] * A[:, None, :]).reshape(self.m, -1),
-                                       eye=torch.eye(self.n, dtype=F64, device=device).reshape(1, -1), G=G,
-                                       M=torch.eye(self.m, dtype=F64, device=device) - inv_L * G, inv_L=inv_L)
-        return self._consts[key]
+    def _build_const(self, device: torch.device) -> _Const:
+        A = torch.as_tensor(self.A, dtype=F64, device=device)
+        G = A @ A.T
+        inv_L = 1.0 / float(np.linalg.eigvalsh(self.A @ self.A.T).max())
+        return _Const(A=A, At=A.T.contiguous(), AA=(A[:, :, None] * A[:, None, :]).reshape(self.m, -1),
+                      eye=torch.eye(self.n, dtype=F64, device=device).reshape(1, -1), G=G,
+                      M=torch.eye(self.m, dtype=F64, device=device) - inv_L * G, inv_L=inv_L)
 
     # -- solve ----------------------------------------------------------------------------------
     def solve(self, y: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
