@@ -292,19 +292,19 @@ def test_fast_projector_uses_the_chain_solver() -> None:
 
 def test_a_hot_signature_replays_a_trace_equal_to_eager_bit_for_bit(monkeypatch: pytest.MonkeyPatch) -> None:
     """After HOT_CALLS calls with one signature the programmes run traced: the same numbers, to the bit."""
-    from dmpc.constraints import chain
+    from dmpc.constraints import chain, replay
 
     gen = torch.Generator().manual_seed(7)
     d = torch.full((5, 8), 0.2, dtype=F64)
     low, high = np.full((5, 9), -0.5), np.full((5, 9), 0.5)
     dlo, dhi = (torch.as_tensor(a) for a in chain_domain(-d.numpy(), d.numpy(), low, high))
     scale = torch.full((5, 1), 0.5, dtype=F64)
-    ys = [4.0 + torch.randn(7, 5, 9, generator=gen, dtype=F64) for _ in range(chain.HOT_CALLS + 2)]  # all off
+    ys = [4.0 + torch.randn(7, 5, 9, generator=gen, dtype=F64) for _ in range(replay.HOT_CALLS + 2)]  # all off
     with monkeypatch.context() as m:
-        m.setattr(chain, "_replay", lambda fn, *args: fn(*args))  # eager only
+        m.setattr(chain, "replay", lambda fn, *args: fn(*args))  # eager only
         ref = [(project_chain(y, -d, d), project_chain(y, -d, d, dlo, dhi, scale)) for y in ys]
     for y, (steps, boxed) in zip(ys, ref, strict=True):
         assert torch.equal(project_chain(y, -d, d), steps)
         assert torch.equal(project_chain(y, -d, d, dlo, dhi, scale), boxed)
-    names = {key[0] for key in chain._traces if key[1][0] == (7, 5, 9)}
+    names = {key[0] for key in replay._traces if key[1][0] == (7, 5, 9)}
     assert names == {"_dp_steps", "_dp_box"}

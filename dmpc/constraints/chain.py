@@ -31,40 +31,18 @@ the batch); the sequential recursion over the n steps is the algorithm. It costs
 
 Speed. The programme has no branch on values, so each of its two variants is replayed as a
 ``torch.jit.trace`` (the same operators, without Python between them: the same output bit for bit)
-once an argument signature (shapes, dtype, device) has come :data:`HOT_CALLS` times, as the sampler's
-every-step projection does; one-off shapes stay eager. Rate limit at B = 16 on the Go2 action
+once an argument signature (shapes, dtype, device) is hot, as the sampler's every-step projection
+makes it (:mod:`dmpc.constraints.replay`); one-off shapes stay eager. Rate limit at B = 16 on the Go2 action
 (192 chains of 12): 1.27 -> 0.93 ms per call on one CPU thread (``python benchmarks/bench_projection.py
 --batch 16``).
 """
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Callable
-
 import numpy as np
 import torch
 
-HOT_CALLS = 3  # calls with one argument signature before the programme is traced for it
-MAX_TRACES = 64  # traced signatures kept (beyond: eager)
-_seen: dict[tuple[object, ...], int] = {}
-_traces: dict[tuple[object, ...], Callable[..., torch.Tensor]] = {}
-
-
-def _replay(fn: Callable[..., torch.Tensor], *args: torch.Tensor) -> torch.Tensor:
-    """``fn(*args)``, through a trace of ``fn`` once the arguments' signature is hot (see the module docstring)."""
-    key = (fn.__name__,) + tuple((tuple(a.shape), a.dtype, a.device) for a in args)
-    graph = _traces.get(key)
-    if graph is not None:
-        return graph(*args)
-    _seen[key] = n = _seen.get(key, 0) + 1
-    if n < HOT_CALLS or len(_traces) >= MAX_TRACES or torch.is_grad_enabled() and any(a.requires_grad for a in args):
-        return fn(*args)
-    with warnings.catch_warnings():  # the tracer's notes on Python ints taken from shapes
-        warnings.simplefilter("ignore")
-        graph = torch.jit.trace(fn, args, check_trace=False)
-    _traces[key] = graph
-    return graph(*args)
+from dmpc.constraints.replay import replay
 
 
 def chain_domain(lower: np.ndarray, upper: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -100,12 +78,12 @@ def project_chain(y: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
     box = dlo is not None
     if n == 1:
         return torch.clamp(y, dlo, dhi) if box else y.clone()
-    x = _replay(_dp_steps, y, lower, upper)
+    x = replay(_dp_steps, y, lower, upper)
     if box:
         assert dhi is not None and bound_scale is not None
         off = ((x < dlo) | (x > dhi)).any(-1)
         if bool(off.all()) and off.shape == y.shape[:-1]:  # every sequence: the full batch, a hot signature
-            x = _replay(_dp_box, y, lower, upper, dlo, dhi, bound_scale)
+            x = replay(_dp_box, y, lower, upper, dlo, dhi, bound_scale)
         elif bool(off.any()):
             shape = torch.broadcast_shapes(y.shape[:-1], lower.shape[:-1], dlo.shape[:-1], bound_scale.shape[:-1])
 

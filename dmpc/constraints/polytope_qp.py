@@ -42,8 +42,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from dmpc.constraints.chain import _replay
 from dmpc.constraints.matrix_solver import MatrixSolver
+from dmpc.constraints.replay import replay
 
 F64 = torch.float64
 LAM_FLOOR = 0.002  # interior-point start: lam = dual-gradient lam + LAM_FLOOR v,
@@ -125,7 +125,7 @@ class PolytopeQP(MatrixSolver[_Const]):
                 break
             if attempt == 0:  # the whole batch: a recurring signature, replayed as a trace once hot
                 v = rp_y.amax(-1, keepdim=True)  # > 0: these points are outside
-                s, lam, res = _replay(_first_stage(s_.dual_iters, steps), rp_y, rp_y * C.inv_L, v, C.M, C.G, C.A,
+                s, lam, res = replay(_first_stage(s_.dual_iters, steps), rp_y, rp_y * C.inv_L, v, C.M, C.G, C.A,
                                       C.At, C.AA, C.eye)
             else:
                 s, lam, res = _ipm(s, lam, res, C.A, C.At, C.AA, C.eye, steps)
@@ -230,8 +230,9 @@ _FIRST_STAGES: dict[tuple[int, int], Callable[..., tuple[torch.Tensor, ...]]] = 
 
 
 def _first_stage(dual_iters: int, steps: int) -> Callable[..., tuple[torch.Tensor, ...]]:
-    """The first attempt's guess as one function of tensors, named by its step counts (the trace cache of
-    :func:`_replay` keys on the name): dual gradient steps, then the interior point started from them."""
+    """The first attempt's guess as one function of tensors, named by its step counts (the trace cache
+    of :func:`~dmpc.constraints.replay.replay` keys on the name): dual gradient steps, then the interior
+    point started from them."""
     if (dual_iters, steps) not in _FIRST_STAGES:
         def run(r: torch.Tensor, rL: torch.Tensor, v: torch.Tensor, M: torch.Tensor, G: torch.Tensor,
                 A: torch.Tensor, At: torch.Tensor, AA: torch.Tensor, eye: torch.Tensor) -> tuple[torch.Tensor, ...]:
