@@ -149,17 +149,19 @@ class _AdmmGroup(_Group):
     center: np.ndarray | None = None
     radius: np.ndarray | None = None
 
+    def per_instance(self, name: str, B: int, device: torch.device) -> torch.Tensor | None:
+        """The (C, k) array ``name`` repeated for B candidates, (B * C, k): one row per solver instance."""
+        if getattr(self, name) is None:
+            return None
+        t = self.tensor(name, device)
+        C, k = t.shape
+        return t.expand(B, C, k).reshape(B * C, k)
+
     def solve(self, y: torch.Tensor) -> torch.Tensor:
         assert self.engine is not None
         B, C, n = y.shape
-        m = self.lo.shape[1]
-
-        def rows(name: str) -> torch.Tensor | None:
-            if getattr(self, name) is None:
-                return None
-            return self.tensor(name, y.device).expand(B, C, m).reshape(B * C, m)
-
-        x = self.engine.solve(y.reshape(B * C, n), rows("lo"), rows("hi"), rows("center"), rows("radius"))
+        x = self.engine.solve(y.reshape(B * C, n), *(self.per_instance(k, B, y.device)
+                                                     for k in ("lo", "hi", "center", "radius")))
         return x.reshape(B, C, n)
 
 
@@ -174,14 +176,11 @@ class _PolytopeGroup(_AdmmGroup):
     def solve(self, y: torch.Tensor) -> torch.Tensor:
         assert self.qp is not None and self.engine is not None
         B, C, n = y.shape
-        m1 = self.qp.m
         yf = y.reshape(B * C, n)
-        x, ok = self.qp.solve(yf, self.tensor("bound", y.device).expand(B, C, m1).reshape(B * C, m1))
+        x, ok = self.qp.solve(yf, self.per_instance("bound", B, y.device))
         if not bool(ok.all()):
             bad = torch.nonzero(~ok).squeeze(-1)
-            m = self.lo.shape[1]
-            lo = self.tensor("lo", y.device).expand(B, C, m).reshape(B * C, m)[bad]
-            hi = self.tensor("hi", y.device).expand(B, C, m).reshape(B * C, m)[bad]
+            lo, hi = (self.per_instance(k, B, y.device)[bad] for k in ("lo", "hi"))  # type: ignore[index]
             x[bad] = self.engine.solve(yf[bad], lo, hi)
         return x.reshape(B, C, n)
 
