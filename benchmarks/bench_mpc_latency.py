@@ -120,13 +120,13 @@ def inference_scheduler(train: Scheduler, ddim_steps: int | None) -> Scheduler:
 class GoalReward:
     """R = -(1/L) sum_t ||pos_t - goal||^2 with a goal that can be moved between plans; (B,)."""
 
-    def __init__(self, layout: Layout, envs: int, candidates: int) -> None:
+    def __init__(self, layout: Layout, envs: int) -> None:
         self.cols = layout.index("pos")
-        self.repeat = candidates
         self.goal = torch.zeros(envs, 2)
 
     def __call__(self, traj: Trajectory) -> torch.Tensor:
-        goal = self.goal.to(traj.data).repeat_interleave(self.repeat, dim=0)[:, None]  # rows are env-major
+        rows_per_env = traj.batch // self.goal.shape[0]  # N candidates in a plan, 1 in the prior tail
+        goal = self.goal.to(traj.data).repeat_interleave(rows_per_env, dim=0)[:, None]  # rows are env-major
         return -(traj.data[..., self.cols] - goal).square().sum(-1).mean(-1)
 
 
@@ -150,7 +150,7 @@ def toy_setup(args: argparse.Namespace, device: torch.device) -> Setup:
         print(f"toy model: {args.train_steps} training steps in {time.perf_counter() - t0:.1f} s, "
               f"final loss {losses[-1]:.3f}")
     wrapper.eval()
-    goal_reward = GoalReward(layout, E, N)
+    goal_reward = GoalReward(layout, E)
     goals = torch.tensor([[1.5, -1.0], [-1.0, 1.0], [0.0, -1.5], [1.0, 1.0]], device=device)
     system = PointMass()
 

@@ -46,7 +46,8 @@ Noised to step K-m = 3 of 10 and denoised for 3 steps, a padded tail of repeated
 regrown into a gait and the robot stops. With ``warm_tail="prior"`` (the default) the sampler
 fills those rows with the model's own x0 prediction from pure noise at the first step of the
 full schedule, the initial state imposed and the first step's guidance applied (one extra model
-call on E rows and one reward gradient); with ``"repeat"`` the padding is kept as given.
+call and the first step's reward gradients, on the E rows, before the copies for the N candidates);
+with ``"repeat"`` the padding is kept as given.
 On the Go2 prior, m = 7 warm starts walk only with the prior's tail (docs/runtime.md).
 """
 
@@ -184,6 +185,7 @@ class DiffusionSampler:
         if not state_idx:
             raise DmpcError("layout has no state fields; the initial state cannot be imposed")
         self.warm_tail = warm_tail
+        self._tail_by_candidate = False  # True once the reward refused the prior tail's E rows (prior_tail)
         self.wrapper = wrapper
         self.scheduler = scheduler
         self.reward = reward
@@ -249,23 +251,26 @@ class DiffusionSampler:
         k_prev = torch.full((tau.shape[0],), self.scheduler.prev_timestep(k), dtype=torch.long, device=tau.device)
         grad = self._reward_grad(tau, k_prev)  # (B, L, D)
         step = (self.guidance_scale * sigma_k) * self.wrapper.scale.square()  # (D,) physical covariance * lambda
-        return tau + step * grad, torch.isfinite(grad).all()
+        return tau + step * grad, all_finite(grad)
 
     def prepare_guidance(self, num_envs: int = 1) -> None:
-        """Record the reward gradient for B = N * ``num_envs`` rows now (modes ``x0`` / ``universal`` with the
-        recorded gradient on), on seeded trajectories of the prior's spread, so the first plans do not pay
-        for it; a reward that cannot be recorded falls back to autograd here, with its notice."""
+        """Record the reward gradient for B = N * ``num_envs`` rows (and for the prior tail's ``num_envs``
+        rows) now (modes ``x0`` / ``universal`` with the recorded gradient on), on seeded trajectories of
+        the prior's spread, so the first plans do not pay for it; a reward that cannot be recorded falls
+        back to autograd here, with its notice."""
         if not (self.reward_gradient.trace and self.guidance and self.guidance_scale > 0.0
                 and self.guidance_mode != "paper"):
             return
         gen = torch.Generator(device=self.wrapper.device).manual_seed(0)
-        shape = (self.n_candidates * num_envs, self.length, self.layout.dim)
-        for _ in range(CHECKED_CALLS + 1):
-            x = torch.randn(shape, generator=gen, device=self.wrapper.device, dtype=self.wrapper.dtype)
-            try:
-                self.reward_gradient(self.reward, self.wrapper.unnormalize(x), self.guidance_norm == "term")
-            except Exception:  # noqa: BLE001 - a reward that fails here fails its plans, where it is reported
-                return
+        rows = [self.n_candidates * num_envs] + ([num_envs] if self.warm_tail == "prior" else [])
+        for batch in dict.fromkeys(rows):
+            for _ in range(CHECKED_CALLS + 1):
+                x = torch.randn((batch, self.length, self.layout.dim), generator=gen, device=self.wrapper.device,
+                                dtype=self.wrapper.dtype)
+                try:
+                    self.reward_gradient(self.reward, self.wrapper.unnormalize(x), self.guidance_norm == "term")
+                except Exception:  # noqa: BLE001 - a reward that fails here fails its plans, where it is reported
+                    return
 
     def _check_gradients(self) -> None:
         """Refuse (guidance on) or warn about (guidance off) reward terms that have no gradient."""
@@ -311,23 +316,23 @@ class DiffusionSampler:
         ``y`` by the chain rule through the normalizer (times ``scale``). ``pullback`` maps a
         gradient with respect to ``y`` to one with respect to the model's input (universal mode).
         """
-        tau = self._impose_s0(self.wrapper.unnormalize(y.detach()).clone(), s0_rows)
-        d = torch.zeros_like(y)
+        tau = self._impose_s0(self.wrapper.unnormalize(y.detach()), s0_rows)  # a new tensor: y is not written
+        d: torch.Tensor | None = None
         for share, g in self.reward_gradient(self.reward, tau, self.guidance_norm == "term"):
             g = self._free(g * self.wrapper.scale)  # d tau / d y; the imposed entries do not depend on y
             if pullback is not None:
                 g = self._free(pullback(g))
             if self.guidance_norm != "none":
                 g = g / g.flatten(1).norm(dim=1).clamp_min(1e-12).view(-1, 1, 1)
-            d = d + share * g
-        return d
+            if share != 1.0:
+                g = share * g
+            d = g if d is None else d + g
+        return torch.zeros_like(y) if d is None else d
 
-    def predict(self, x_k: torch.Tensor, k: int, s0_rows: torch.Tensor, repeat: int = 1
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The (guided) x0 prediction at step ``k``: (x0_hat (R, L, D) normalized, 0-dim bool: finite direction).
+    def predict(self, x_k: torch.Tensor, k: int, s0_rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The (guided) x0 prediction at step ``k``: (x0_hat (M, L, D) normalized, 0-dim bool: finite direction).
 
-        ``x_k`` (M, L, D) normalized; the model's prediction is repeated ``repeat`` times per row
-        (``repeat_interleave``, R = M * repeat) and ``s0_rows`` (R, S) are the initial states of the R rows.
+        ``x_k`` (M, L, D) normalized, ``s0_rows`` (M, S) the initial states of its rows.
         Without guidance, or in the paper's mode, this is the model's prediction. In modes ``x0`` /
         ``universal`` it is moved ``guidance_substeps`` times by lambda_k * direction (not where lambda_k = 0).
         """
@@ -335,45 +340,61 @@ class DiffusionSampler:
         k_vec = torch.full((x_k.shape[0],), k, dtype=torch.long, device=x_k.device)
         step = self._step_size(k) if self.guidance and self.guidance_mode != "paper" else 0.0
         if step == 0.0:
-            return self.wrapper.model(x_k, k_vec).repeat_interleave(repeat, dim=0), finite
+            return self.wrapper.model(x_k, k_vec), finite
         pullback = None
         if self.guidance_mode == "universal":
             with torch.enable_grad():
                 inp = x_k.detach().requires_grad_(True)
-                pred = self.wrapper.model(inp, k_vec).repeat_interleave(repeat, dim=0)
+                pred = self.wrapper.model(inp, k_vec)
 
-            def pullback(g: torch.Tensor) -> torch.Tensor:  # J^T g through the denoiser, back on the R rows
+            def pullback(g: torch.Tensor) -> torch.Tensor:  # J^T g through the denoiser
                 with torch.enable_grad():
-                    jt = torch.autograd.grad(pred, inp, grad_outputs=g, retain_graph=True)[0]
-                return jt.repeat_interleave(repeat, dim=0) / repeat
+                    return torch.autograd.grad(pred, inp, grad_outputs=g, retain_graph=True)[0]
 
             x0 = pred.detach()
         else:
-            x0 = self.wrapper.model(x_k, k_vec).repeat_interleave(repeat, dim=0)
+            x0 = self.wrapper.model(x_k, k_vec)
         for _ in range(self.guidance_substeps):
             d = self._direction(x0, s0_rows, pullback)
-            finite &= torch.isfinite(d).all()
+            finite &= all_finite(d)
             x0 = x0 + step * d
         return x0, finite
 
     def prior_tail(self, s0: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         """(E, S) -> (B, L, D) normalized: the model's x0 prediction from noise at the schedule's first step.
 
-        One prediction per environment (the model runs on E rows, not B), the initial state imposed on
-        row 0 of the noise so that it continues from it, repeated for the N candidates; with guidance
-        on, each candidate's copy is guided as at the first step (modes ``x0`` / ``universal``) or takes
-        the first step's update (``paper``, Sigma_k of the noisiest step).
+        One prediction per environment, the initial state imposed on row 0 of the noise so that it
+        continues from it; with guidance on, guided as at the first step (modes ``x0`` / ``universal``)
+        or given the first step's update (``paper``, Sigma_k of the noisiest step); then repeated for
+        the N candidates. The model and the reward gradient run on the E rows, not B: the N copies of
+        an environment are equal, and a reward scores each row on its own, so guiding the copies one
+        by one would repeat the same work N times.
         Used to fill the rows of a warm start that the shifted plan does not cover.
         """
         wrapper, N = self.wrapper, self.n_candidates
         E, L, D = s0.shape[0], self.length, self.layout.dim
+        s0 = s0.to(wrapper.dtype)
         noise = torch.randn((E, L, D), generator=generator, device=s0.device, dtype=wrapper.dtype)
-        x = wrapper.normalize(self._impose_s0(wrapper.unnormalize(noise), s0.to(wrapper.dtype)))
+        x = wrapper.normalize(self._impose_s0(wrapper.unnormalize(noise), s0))
         k = self.scheduler.timesteps_from(0)[0]
-        s0_rep = s0.to(wrapper.dtype).repeat_interleave(N, dim=0)
-        x0 = self.predict(x, k, s0_rep, repeat=N)[0]  # the model on E rows; x0 / universal: guided on the B rows
+        if not self._tail_by_candidate:
+            try:
+                return self._first_step_x0(x, k, s0).repeat_interleave(N, dim=0)
+            except Exception:  # a reward that only takes E x N rows (it indexes by candidate): guide the B rows
+                if not self.guidance or N == 1:
+                    raise
+                x0 = self._first_step_x0(x.repeat_interleave(N, dim=0), k, s0.repeat_interleave(N, dim=0))
+                self._tail_by_candidate = True  # it failed on E rows and works on B: keep to B rows from now on
+                print(f"dmpc: the reward does not score {E} row(s) on their own (it expects {E} x {N}); the prior "
+                      f"tail is guided on all {E * N} rows from now on", file=sys.stderr, flush=True)
+                return x0
+        return self._first_step_x0(x.repeat_interleave(N, dim=0), k, s0.repeat_interleave(N, dim=0))
+
+    def _first_step_x0(self, x: torch.Tensor, k: int, s0: torch.Tensor) -> torch.Tensor:
+        """(M, L, D) noise at the first step k, (M, S) -> (M, L, D) the guided x0 prediction (normalized)."""
+        x0 = self.predict(x, k, s0)[0]  # x0 / universal: guided
         if self.guidance and self.guidance_mode == "paper":  # the first step's guidance, so the tail sees the task
-            x0 = wrapper.normalize(self.apply_guidance(wrapper.unnormalize(x0), k)[0])
+            x0 = self.wrapper.normalize(self.apply_guidance(self.wrapper.unnormalize(x0), k)[0])
         return x0
 
     def _check_inputs(self, s0: torch.Tensor, warm_start: torch.Tensor | None, skip_steps: int,

@@ -271,6 +271,54 @@ def test_prior_tail_costs_one_model_call_at_the_first_step(toy: Toy) -> None:
         assert counter.k == expected, (tail, rows)
 
 
+@pytest.mark.parametrize("mode", ["x0", "universal", "paper"])
+def test_prior_tail_guided_once_per_env_equals_guiding_every_candidate(toy: Toy, mode: str) -> None:
+    """The tail is guided on its E rows and then repeated: what guiding each of the N equal copies gives."""
+    N, s0 = 4, s0_batch(toy, 3)
+    smp = make(toy, n_candidates=N, guidance_mode=mode, guidance_scale=0.7)
+    tail = smp.prior_tail(s0, gen(21))
+    assert tail.shape == (3 * N, H, 6)
+    # the same noise, the model on E rows, then the guidance of every copy (B rows), by hand
+    w = toy.wrapper
+    noise = torch.randn((3, H, 6), generator=gen(21))
+    x = w.normalize(smp._impose_s0(w.unnormalize(noise), s0))
+    k = smp.scheduler.timesteps_from(0)[0]
+    s0_rep = s0.repeat_interleave(N, dim=0)
+    if mode == "paper":
+        x0 = w.model(x, torch.full((3,), k)).repeat_interleave(N, dim=0)
+        expected = w.normalize(smp.apply_guidance(w.unnormalize(x0), k)[0])
+    else:
+        expected = smp.predict(x.repeat_interleave(N, dim=0), k, s0_rep)[0]
+    torch.testing.assert_close(tail, expected, rtol=1e-6, atol=1e-6)
+    assert not torch.allclose(tail, w.model(x, torch.full((3,), k)).repeat_interleave(N, dim=0))  # it was guided
+
+
+def test_a_reward_that_needs_every_candidate_gets_the_tail_guided_per_candidate(
+        toy: Toy, capsys: pytest.CaptureFixture[str]) -> None:
+    """A reward that indexes by candidate (one goal per row of E x N) fails on the tail's E rows: one notice,
+    then the tail is guided on the B rows, as every plan is."""
+    N, s0 = 3, s0_batch(toy, 2)
+    goals = torch.randn(2 * N, 2, generator=gen(22))
+
+    def per_candidate(traj: Trajectory) -> _Result:
+        total = -(traj.get("pos")[:, -1] - goals).pow(2).sum(-1)  # broadcasts only for B = E x N rows
+        return _Result(total, {"goal": total})
+
+    smp = make(toy, reward=per_candidate, n_candidates=N, guidance_scale=0.7)
+    warm = toy.data[:2].clone()
+    for _ in range(2):
+        res = smp.plan(s0, warm_start=warm, skip_steps=7, generator=gen(23), warm_rows=4)
+        assert torch.isfinite(res.candidates).all()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["dmpc: the reward does not score 2 row(s) on their own (it expects 2 x 3); the prior tail is "
+                   "guided on all 6 rows from now on"]
+    noise = torch.randn((2, H, 6), generator=gen(24))
+    x = toy.wrapper.normalize(smp._impose_s0(toy.wrapper.unnormalize(noise), s0))
+    k = smp.scheduler.timesteps_from(0)[0]
+    expected = smp.predict(x.repeat_interleave(N, dim=0), k, s0.repeat_interleave(N, dim=0))[0]
+    torch.testing.assert_close(smp.prior_tail(s0, gen(24)), expected)
+
+
 def test_prior_tail_regrows_the_padding_of_a_shifted_plan(toy: Toy) -> None:
     """The rows a shift padded (repeats of the last row) break the dynamics; the prior's tail does not.
 
@@ -491,7 +539,8 @@ def test_a_recorded_reward_gradient_plans_what_autograd_plans(toy: Toy, mode: st
         assert smp.reward_gradient.trace == trace and smp.reward_gradient.failure is None
         plans.append(smp.plan(s0, generator=gen(5)))
     torch.testing.assert_close(plans[1].candidates, plans[0].candidates, rtol=1e-5, atol=1e-5)
-    assert len(smp.reward_gradient._graphs) == 1  # recorded once, by prepare_guidance, for B = 16
+    # recorded by prepare_guidance only: for the plan's B = 16 rows and the prior tail's E = 2
+    assert sorted(key[1][0] for key in smp.reward_gradient._graphs) == [2, 16]
 
 
 def test_universal_direction_is_the_reward_gradient_pulled_back_through_the_denoiser(toy: Toy) -> None:
