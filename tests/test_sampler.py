@@ -659,3 +659,28 @@ def test_a_term_without_gradient_is_refused_with_guidance_and_warned_without(
     assert len(err) == 1 and err[0].startswith("warning: rewards.broken: ")
     make(toy, reward=_composite(lambda t: -t.get("vel").pow(2).sum((1, 2))))  # a fine term passes silently
     assert capsys.readouterr().err == ""
+
+
+def test_the_sampler_ab_benchmark_gives_equal_chains_for_equal_samplers(
+        repo: object, capsys: pytest.CaptureFixture[str]) -> None:
+    """bench_sampler_ab.py with this very module as the "old" one: the two chains of warm plans are equal."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(str(repo))
+    spec = importlib.util.spec_from_file_location("bench_sampler_ab", root / "benchmarks" / "bench_sampler_ab.py")
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    threads = torch.get_num_threads()
+    try:
+        rc = bench.main(["--old", str(root / "dmpc" / "sampler.py"), "--checkpoint", str(root / "dmpc/assets/go2_walk"),
+                         "--task", str(root / "tasks/walk.yaml"), "--blocks", "1", "--zero-model"])
+    finally:
+        torch.set_num_threads(threads)
+    assert rc == 0
+    out = capsys.readouterr().out.splitlines()
+    new_row = next(line for line in out if line.startswith("| new"))
+    assert new_row.split("|")[-2].strip() == "0.0e+00"  # the chains' plans are identical
+    assert bench.main(["--old", str(root / "no_such_sampler.py")]) == 2
+    assert "--old: no such file" in capsys.readouterr().err
