@@ -7,7 +7,8 @@
 #                                                #   (the real-time prior; ~16 min training on 2 shared cores)
 #   bash scripts/reproduce_checkpoint.sh finetuned   # dmpc/assets/go2_walk_finetuned: the shipped go2_walk
 #                                                #   finetuned under domain randomization (~1 min collection,
-#                                                #   ~17 min finetuning on 2 shared cores)
+#                                                #   ~15 min finetuning on one core; ITERATIONS=214 for the
+#                                                #   ~1M-env-step run, ~70 min)
 #   bash scripts/reproduce_checkpoint.sh policy      # dmpc/assets/go2_walk_policy: the Diffusion Policy baseline
 #                                                #   (Table I's first column) on the same demonstrations
 # The shipped go2_walk, go2_walk_small and go2_walk_policy come out bit-identical at commit 9741904
@@ -15,8 +16,10 @@
 # new demonstrator's data, on which `default` trains a prior that walks with other numbers (walk E_v
 # 22.4 %, 107.6 J/m). `finetuned` collects its randomized replay data with the demonstrator's
 # privileged inputs hidden (--privileged 0: with them the finetuning collapses in its second
-# iteration, docs/neural-rewards-and-finetuning.md, Limits); the result is not the shipped
-# go2_walk_finetuned (made at 9741904) but the one measured there as "Table II with the fix".
+# iteration, docs/neural-rewards-and-finetuning.md, Limits) and finetunes with the slower, anchored
+# update that keeps improving at 1M env steps (lr 3e-5, an EMA of the weights, a 100,000-window replay
+# buffer); with ITERATIONS=214 these are the settings the shipped go2_walk_finetuned was made with
+# (docs/neural-rewards-and-finetuning.md, "Finetuning at scale").
 # Pass STEPS=... to train longer. A killed run continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -36,9 +39,9 @@ if [ "$VARIANT" = finetuned ]; then
   RESUME=""
   [ -f "runs/finetune/$NAME/finetune_state.safetensors" ] && RESUME="--resume"
   dmpc finetune --checkpoint dmpc/assets/go2_walk --task tasks/walk.yaml --out "runs/finetune/$NAME" \
-    --iterations 40 --envs 32 --rollout-seconds 5 --dataset data/go2_dr_nominal_demo.h5 --mix-ratio 0.5 \
-    --max-normalized 20 --steps-per-iteration 100 --temperature 1.0 --top-k 32 --lr 1e-4 \
-    --fall-penalty 2.0 --fall-window 100 --no-progress $RESUME \
+    --iterations "${ITERATIONS:-40}" --envs 32 --rollout-seconds 5 --dataset data/go2_dr_nominal_demo.h5 \
+    --mix-ratio 0.5 --max-normalized 20 --steps-per-iteration 100 --temperature 1.0 --top-k 32 \
+    --lr 3e-5 --ema-decay 0.999 --buffer-size 100000 --fall-penalty 2.0 --fall-window 100 --no-progress $RESUME \
     env.command.mode=random '+env.command.vx=[0.3,1.1]' '+env.command.vy=[0.0,0.0]' '+env.command.yaw=[0.0,0.0]'
   mkdir -p "dmpc/assets/$NAME"
   cp "runs/finetune/$NAME/checkpoint.json" "runs/finetune/$NAME/checkpoint.safetensors" "dmpc/assets/$NAME/"
