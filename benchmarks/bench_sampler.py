@@ -6,7 +6,7 @@
 
 Rows: DDPM K = 10 from noise, DDPM K = 10 warm-started with m = 7 (3 steps), DDIM 3 steps from noise;
 each with reward guidance off and on (lambda = 1), one environment (E = 1), no constraint set.
-The model is the toy MLP denoiser (H = 10, D = 6), briefly trained on scripted data (timing does not
+The model is the toy MLP denoiser (L = 10 rows, i.e. H = 9, D = 6), briefly trained on scripted data (timing does not
 depend on the weights; ``--train-steps 0`` skips training). A plan includes the final ranking and the
 one host sync of the non-finite check; CUDA plans are additionally synchronized before the clock stops.
 Columns: wall-clock p50 / p99, and the p50 CPU time of the calling thread (``time.thread_time``; with
@@ -28,7 +28,7 @@ from dmpc.layout import Trajectory
 from dmpc.robots.point_mass import DT, generate_dataset, point_mass_layout
 from dmpc.sampler import DiffusionSampler
 
-H = 10
+L = 10  # rows of a trajectory (the planner horizon H = L - 1)
 
 
 @dataclass
@@ -86,8 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     device = torch.device(args.device)
     torch.manual_seed(args.seed)
     layout = point_mass_layout()
-    data = generate_dataset(num_episodes=128, length=64, window=H, seed=args.seed).to(device)
-    wrapper = DenoiserWrapper(MLPDenoiser(H, layout.dim, hidden=128, depth=2), Normalizer.fit(data)).to(device)
+    data = generate_dataset(num_episodes=128, length=64, window=L, seed=args.seed).to(device)
+    wrapper = DenoiserWrapper(MLPDenoiser(L, layout.dim, hidden=128, depth=2), Normalizer.fit(data)).to(device)
     if args.train_steps > 0:
         fit(wrapper, DDPMScheduler(10), data, steps=args.train_steps, batch_size=256, lr=3e-3,
             cond_idx=layout.indices("state"), generator=torch.Generator(device=device).manual_seed(args.seed))
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         ("DDIM 3 steps", DDIMScheduler(10, 3), False),
     ]
     print(f"device={device} threads={torch.get_num_threads()} torch={torch.__version__} "
-          f"model=MLPDenoiser(H={H}, D={layout.dim}, hidden=128, depth=2) E=1 repeats={args.repeats}")
+          f"model=MLPDenoiser(L={L}, D={layout.dim}, hidden=128, depth=2) E=1 repeats={args.repeats}")
     header = (f"{'sampler':<20} {'guidance':>8} {'N':>5} {'steps':>5} {'p50 ms':>9} {'p99 ms':>9} "
               f"{'cpu p50':>9}")
     print(header)
