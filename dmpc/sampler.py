@@ -383,12 +383,12 @@ class DiffusionSampler:
             except Exception:  # a reward that only takes E x N rows (it indexes by candidate): guide the B rows
                 if not self.guidance or N == 1:
                     raise
-                x0 = self._first_step_x0(x.repeat_interleave(N, dim=0), k, s0.repeat_interleave(N, dim=0))
-                self._tail_by_candidate = True  # it failed on E rows and works on B: keep to B rows from now on
-                print(f"dmpc: the reward does not score {E} row(s) on their own (it expects {E} x {N}); the prior "
-                      f"tail is guided on all {E * N} rows from now on", file=sys.stderr, flush=True)
-                return x0
-        return self._first_step_x0(x.repeat_interleave(N, dim=0), k, s0.repeat_interleave(N, dim=0))
+        x0 = self._first_step_x0(x.repeat_interleave(N, dim=0), k, s0.repeat_interleave(N, dim=0))
+        if not self._tail_by_candidate:  # it failed on E rows and works on B: keep to B rows from now on
+            self._tail_by_candidate = True
+            print(f"dmpc: the reward does not score {E} row(s) on their own (it expects {E} x {N}); the prior "
+                  f"tail is guided on all {E * N} rows from now on", file=sys.stderr, flush=True)
+        return x0
 
     def _first_step_x0(self, x: torch.Tensor, k: int, s0: torch.Tensor) -> torch.Tensor:
         """(M, L, D) noise at the first step k, (M, S) -> (M, L, D) the guided x0 prediction (normalized)."""
