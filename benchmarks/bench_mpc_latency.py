@@ -60,6 +60,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from timing import GEMM_N, forward_flops, gemm_gflops, sync
 
 from dmpc.diffusion import DDIMScheduler, DDPMScheduler, DenoiserWrapper, Scheduler
 from dmpc.diffusion.compiled import CHECKED_CALLS, COMPILE_MODES, CompiledDenoiser, compiled_denoiser
@@ -224,40 +225,6 @@ def checkpoint_setup(args: argparse.Namespace, device: torch.device) -> Setup:
 
 
 # -- running ------------------------------------------------------------------------------------------
-GEMM_N = 256
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def gemm_gflops(device: torch.device, repeats: int = 200) -> float:
-    """This machine's float32 GEMM rate now: one GEMM_N^3 matmul, median of ``repeats``; GFLOP/s."""
-    a = torch.randn(GEMM_N, GEMM_N, device=device)
-    b = torch.randn(GEMM_N, GEMM_N, device=device)
-    times = []
-    for i in range(repeats + 10):
-        _sync(device)
-        t = time.perf_counter()
-        a @ b
-        _sync(device)
-        if i >= 10:
-            times.append(time.perf_counter() - t)
-    return 2 * GEMM_N**3 / float(np.median(times)) / 1e9
-
-
-def forward_flops(model: torch.nn.Module, batch: int, length: int, dim: int, device: torch.device) -> int:
-    """FLOPs of one model forward at ``batch`` (torch's FlopCounterMode: matmuls, convolutions, attention)."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    eager = getattr(model, "eager", model)
-    x = torch.randn(batch, length, dim, device=device)
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        eager(x, torch.ones(batch, dtype=torch.long, device=device))
-    return int(counter.get_total_flops())
-
-
 def forward_ms(model: torch.nn.Module, batch: int, length: int, dim: int, device: torch.device,
                repeats: int = 100) -> float:
     """Median wall ms of one forward of ``model`` (the planner's own path, compiled or not) at ``batch``."""
@@ -266,10 +233,10 @@ def forward_ms(model: torch.nn.Module, batch: int, length: int, dim: int, device
     times = []
     with torch.no_grad():
         for i in range(repeats + CHECKED_CALLS + 3):
-            _sync(device)
+            sync(device)
             t = time.perf_counter()
             model(x, k)
-            _sync(device)
+            sync(device)
             if i >= CHECKED_CALLS + 3:
                 times.append(time.perf_counter() - t)
     return float(np.median(times)) * 1e3

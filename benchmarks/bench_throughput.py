@@ -19,6 +19,14 @@ so the smaller of them is the bound. ``x E=1`` is the throughput relative to the
 same run (the batching gain). Each row also gives plan ms per env-plan (plan ms / E).
 ``--baseline KEY=VALUE ...`` also runs every E with those overrides added (right after the E's own
 run) and adds ``/ baseline``: the row's env-steps/s over the baseline's, from the same run.
+
+The model's arithmetic bounds the rate: every row counts the rows the denoiser ran in the timed
+rollout (a forward pre-hook) times its FLOPs per row (torch's FlopCounterMode), and measures this
+machine's GEMM rate (one 256^3 float32 matmul) with the run's torch threads. ``model GFLOP/s`` is
+that arithmetic over the plan time; ``FLOP bound`` = E x ticks / (model FLOPs / GEMM rate), the
+env-steps/s if the model ran at the GEMM rate and nothing else (no simulator, no guidance) cost time.
+``planner.cpu_threads=2`` (``--override``) plans with both cores of a 2-core machine: lockstep runs
+give the same actions with 1 or 2 threads, but on a busy machine 2 threads can be far slower.
 """
 
 from __future__ import annotations
@@ -29,6 +37,7 @@ import time
 from typing import Any
 
 import torch
+from timing import forward_flops, gemm_gflops
 
 from dmpc import robots
 from dmpc.apps.evaluate import MPCPolicy, check_env
@@ -60,6 +69,15 @@ def run_one(args: argparse.Namespace, E: int, extra: list[str] | None = None) ->
     check_env(task)
     planner = build_planner(task, load_task_checkpoint(task, task.spec.planner.device))
     clock = [0.0]
+    model = planner.sampler.wrapper.model
+    rows = [0]  # denoiser rows run while counting
+    counting = [False]
+
+    def count(_module: Any, inputs: tuple[Any, ...]) -> None:
+        if counting[0]:
+            rows[0] += int(inputs[0].shape[0])
+
+    hook = model.register_forward_pre_hook(count)
     envs = [TimedEnv(robots.make(task.spec.robot, dict(task.spec.env)), clock) for _ in range(E)]
 
     def loop(seconds: float, seed: int) -> tuple[Any, dict[str, Any], float]:
@@ -76,7 +94,13 @@ def run_one(args: argparse.Namespace, E: int, extra: list[str] | None = None) ->
     if args.warmup > 0:
         loop(args.warmup, 1)
     clock[0] = 0.0
+    counting[0] = True
     out, st, wall = loop(args.seconds, 0)
+    counting[0] = False
+    hook.remove()
+    L, D = model.length, model.dim
+    flops = rows[0] * forward_flops(model, 16, L, D, planner.device) / 16
+    gemm = gemm_gflops(planner.device)
     ticks, plans = out.ticks, int(st["plans"])
     plan_s = sum(st["latency_ms"]) / 1e3
     sim_s = clock[0]
@@ -87,6 +111,9 @@ def run_one(args: argparse.Namespace, E: int, extra: list[str] | None = None) ->
         "rate": steps / wall, "plans_per_s": plans / wall, "plan_ms": 1e3 * plan_s / max(plans, 1),
         "sim_only": steps / sim_s if sim_s > 0 else float("inf"),
         "plan_only": steps / plan_s if plan_s > 0 else float("inf"),
+        "threads": torch.get_num_threads(), "gemm": gemm, "model_rows": rows[0], "model_flops": flops,
+        "model_gflops": flops / plan_s / 1e9 if plan_s > 0 else 0.0,
+        "flop_bound": steps / (flops / (gemm * 1e9)) if flops > 0 else float("inf"),
     }
 
 
@@ -113,19 +140,21 @@ def main(argv: list[str] | None = None) -> int:
     except DmpcError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); task {args.task} "
+    print(f"torch {torch.__version__}, {rows[0]['threads']} thread(s); task {args.task} "
           f"{' '.join(args.override)}; {args.seconds} s simulated per E, lockstep")
     base = rows[0]["rate"]
     print("| run | E | B = E N | ticks | env steps | wall s | env-steps/s | x E=1 | plans/s | plan ms | plan ms / env "
-          "| sim share | plan share | other share | sim-only steps/s | plan-only steps/s | falls |")
-    print("|---" * 17 + "|")
+          "| sim share | plan share | other share | sim-only steps/s | plan-only steps/s | threads | GEMM GFLOP/s "
+          "| model GFLOP/s | FLOP bound steps/s | falls |")
+    print("|---" * 21 + "|")
     for r in rows if not bases else [x for pair in zip(rows, bases, strict=True) for x in pair]:
         other = max(0.0, r["wall"] - r["sim_s"] - r["plan_s"])
         print(f"| {r.get('tag', 'this')} | {r['E']} | {r['B']} | {r['ticks']} | {r['steps']} | {r['wall']:.2f} | "
               f"{r['rate']:.0f} | "
               f"{r['rate'] / base:.2f} | {r['plans_per_s']:.2f} | {r['plan_ms']:.1f} | {r['plan_ms'] / r['E']:.2f} | "
               f"{r['sim_s'] / r['wall']:.0%} | {r['plan_s'] / r['wall']:.0%} | {other / r['wall']:.0%} | "
-              f"{r['sim_only']:.0f} | {r['plan_only']:.0f} | {r['falls']} |")
+              f"{r['sim_only']:.0f} | {r['plan_only']:.0f} | {r['threads']} | {r['gemm']:.0f} | "
+              f"{r['model_gflops']:.0f} | {r['flop_bound']:.0f} | {r['falls']} |")
     for r, b in zip(rows, bases, strict=False):
         print(f"E={r['E']}: env-steps/s {r['rate']:.0f} vs {b['rate']:.0f} with {' '.join(args.baseline)}: "
               f"/ baseline = {r['rate'] / b['rate']:.2f}; plan ms {r['plan_ms']:.1f} vs {b['plan_ms']:.1f} "

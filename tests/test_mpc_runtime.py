@@ -605,11 +605,13 @@ def test_from_planner_spec() -> None:
         11, 3, 7, True, 4)
 
 
-def test_latency_benchmark_runs(capsys: pytest.CaptureFixture[str], repo: object) -> None:
+def test_latency_benchmark_runs(capsys: pytest.CaptureFixture[str], repo: object,
+                                monkeypatch: pytest.MonkeyPatch) -> None:
     import importlib.util
     from pathlib import Path
 
     path = Path(str(repo)) / "benchmarks" / "bench_mpc_latency.py"
+    monkeypatch.syspath_prepend(str(path.parent))  # as when run as a script: its helpers (timing.py) beside it
     spec = importlib.util.spec_from_file_location("bench_mpc_latency", path)
     assert spec is not None and spec.loader is not None
     bench = importlib.util.module_from_spec(spec)
@@ -633,3 +635,31 @@ def test_latency_benchmark_runs(capsys: pytest.CaptureFixture[str], repo: object
     for r in rows.values():  # forward ms, forward / FLOP floor, plan / (model calls x forward): measured ratios
         fwd, floor_ratio, plan_ratio = (float(v) for v in r[-3:])
         assert fwd > 0 and floor_ratio > 0 and plan_ratio > 0
+
+
+def test_throughput_benchmark_counts_the_model_rows(repo: object, monkeypatch: pytest.MonkeyPatch) -> None:
+    """bench_throughput's FLOP bound rests on the rows the denoiser ran: one cold plan and one warm one."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(str(repo)) / "benchmarks" / "bench_throughput.py"
+    monkeypatch.syspath_prepend(str(path.parent))
+    monkeypatch.chdir(str(repo))
+    spec = importlib.util.spec_from_file_location("bench_throughput", path)
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    threads = torch.get_num_threads()
+    try:
+        spec.loader.exec_module(bench)
+        args = bench.argparse.Namespace(task="tasks/walk.yaml", override=["planner.n_candidates=4"], seconds=0.2,
+                                        warmup=0.0)
+        row = bench.run_one(args, 2)
+    finally:
+        torch.set_num_threads(threads)
+    # 10 ticks of config E (D = 3, m = 7 of 10 steps): a cold plan at tick 0 (10 steps at B = E N = 8), a
+    # warm one at tick 8 (3 steps at B = 8 and the prior tail at B = E = 2)
+    assert (row["ticks"], row["plans"], row["cold"]) == (10, 2, 1)
+    assert row["model_rows"] == 10 * 8 + 3 * 8 + 2
+    assert row["model_flops"] > 0 and row["gemm"] > 0
+    assert row["flop_bound"] == pytest.approx(row["steps"] / (row["model_flops"] / (row["gemm"] * 1e9)))
+
