@@ -77,6 +77,7 @@ from typing import Any, Literal
 import h5py
 import numpy as np
 
+from dmpc.closeable import Closeable
 from dmpc.deprecation import length_was_horizon
 from dmpc.errors import DmpcError
 from dmpc.io.files import clean_stale_tmp, to_jsonable
@@ -223,7 +224,7 @@ def _check_format(f: h5py.File, path: Path) -> None:
         raise DmpcError(f"{path}: dataset format version {version} is newer than this dmpc ({FORMAT_VERSION})")
 
 
-class DatasetWriter:
+class DatasetWriter(Closeable):
     """Appends episodes to a dataset file; the only code that writes one.
 
     ``mode="create"`` makes a new file (an existing path is refused); ``mode="resume"`` opens an
@@ -422,12 +423,6 @@ class DatasetWriter:
                     self._file.close()
             finally:
                 self._file = None
-
-    def __enter__(self) -> DatasetWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def __del__(self) -> None:
         with contextlib.suppress(Exception):

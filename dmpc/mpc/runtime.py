@@ -79,6 +79,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 import torch
 
+from dmpc.closeable import Closeable
 from dmpc.constraints.base import all_finite
 from dmpc.errors import DmpcError, PlanFailure
 from dmpc.layout import Layout
@@ -167,7 +168,7 @@ def _sampler_device(sampler: Any) -> torch.device | None:
     return torch.device(dev) if dev is not None else None
 
 
-class MPCController:
+class MPCController(Closeable):
     """Receding-horizon control with a diffusion planner, batched over E envs (see the module docstring).
 
     Args:
@@ -431,12 +432,6 @@ class MPCController:
             if self._executor is not None:
                 self._executor.shutdown(wait=True)
                 self._executor = None
-
-    def __enter__(self) -> MPCController:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # -- internals --------------------------------------------------------------------------------
     def _drain(self) -> None:

@@ -43,6 +43,7 @@ if not _MUJOCO_GL_WAS_SET:
 import mujoco  # noqa: E402  (MUJOCO_GL must be set first)
 import numpy as np  # noqa: E402
 
+from dmpc.closeable import Closeable  # noqa: E402
 from dmpc.errors import DmpcError  # noqa: E402
 
 PACKAGES_HINT = "apt-get install -y libosmesa6 (brings EGL too), or libegl1 libgl1-mesa-dri; then MUJOCO_GL=egl"
@@ -146,7 +147,7 @@ QUALITIES = {
 }
 
 
-class FrameGrabber:
+class FrameGrabber(Closeable):
     """Renders (H, W, 3) uint8 frames of ``model`` for any ``data``, camera tracking a body.
 
     ``camera`` is a :class:`TrackingCamera` (default: follow ``trunk``, or the world origin when the
@@ -217,12 +218,6 @@ class FrameGrabber:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None  # type: ignore[assignment]
-
-    def __enter__(self) -> FrameGrabber:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 _grabbers: dict[tuple[int, int, int], FrameGrabber] = {}
