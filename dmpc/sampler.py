@@ -227,16 +227,6 @@ class DiffusionSampler:
             raise DmpcError(f"reward must return an object whose .total is shaped ({tau.shape[0]},), got {got}")
         return out
 
-    def _reward_grad(self, tau: torch.Tensor, k_prev: torch.Tensor) -> torch.Tensor:
-        """(B, L, D) -> (B, L, D) grad_tau R(tau), physical units, on a detached leaf."""
-        with torch.enable_grad():
-            leaf = tau.detach().requires_grad_(True)
-            total = self._evaluate(leaf, k_prev).total
-            if not total.requires_grad:
-                raise DmpcError("guidance is on but the reward does not depend differentiably on the trajectory")
-            (grad,) = torch.autograd.grad(total.sum(), leaf, allow_unused=True)
-        return torch.zeros_like(tau) if grad is None else grad
-
     def apply_guidance(self, tau: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The paper's step (2) after the reverse step from ``k``: tau + lambda * Sigma_k * scale**2 * grad_tau R(tau).
 
@@ -249,7 +239,8 @@ class DiffusionSampler:
         if sigma_k <= 0.0 or self.guidance_scale == 0.0:
             return tau, finite
         k_prev = torch.full((tau.shape[0],), self.scheduler.prev_timestep(k), dtype=torch.long, device=tau.device)
-        grad = self._reward_grad(tau, k_prev)  # (B, L, D)
+        parts = self.reward_gradient.autograd(self.reward, tau, per_term=False, k=k_prev)  # the total's, (B, L, D)
+        grad = parts[0][1] if parts else torch.zeros_like(tau)
         step = (self.guidance_scale * sigma_k) * self.wrapper.scale.square()  # (D,) physical covariance * lambda
         return tau + step * grad, all_finite(grad)
 

@@ -11,7 +11,8 @@ on the trajectory; otherwise the total. ``share`` is |w_i| / sum_j |w_j| over th
 
 Two paths, the same numbers:
 
-    autograd  one reward evaluation and one ``torch.autograd.grad`` per part, every call
+    autograd  one reward evaluation and one ``torch.autograd.grad`` per part, every call (also the
+              paper mode's gradient of the total, which tells the reward the noise level k)
     trace     the reward's forward and backward recorded once (``make_fx`` of ``torch.func.vjp``,
               then ``torch.jit.trace``) and replayed: no Python and no autograd engine between the
               ~60 operators. On the Go2 walk reward at B = 16 on one CPU thread 0.12 ms against
@@ -66,10 +67,10 @@ class RewardGradient:
             return {n: float(w) for n, w in weights.items() if w != 0.0 and n in out.terms}
         return None
 
-    def _values(self, reward: RewardFn, tau: torch.Tensor, per_term: bool, names: list[str | None] | None = None
-                ) -> tuple[list[str | None], list[float], list[torch.Tensor]]:
-        """(names, shares, values (B,)) of the parts at ``tau``; the names fixed when given."""
-        out = reward(Trajectory(tau, self.layout, self.dt, None))
+    def _values(self, reward: RewardFn, tau: torch.Tensor, per_term: bool, names: list[str | None] | None = None,
+                k: torch.Tensor | None = None) -> tuple[list[str | None], list[float], list[torch.Tensor]]:
+        """(names, shares, values (B,)) of the parts at ``tau`` (noise level ``k``); the names fixed when given."""
+        out = reward(Trajectory(tau, self.layout, self.dt, k))
         weights = self._weights(out, per_term)
         if weights is None:
             return [None], [1.0], [out.total]
@@ -77,11 +78,13 @@ class RewardGradient:
         names = list(weights) if names is None else names
         return names, [abs(weights[n]) / total for n in names], [weights[n] * out.terms[n] for n in names]  # type: ignore[index]
 
-    def autograd(self, reward: RewardFn, tau: torch.Tensor, per_term: bool = True) -> Parts:
-        """The parts' gradients by autograd (the reference path)."""
+    def autograd(self, reward: RewardFn, tau: torch.Tensor, per_term: bool = True,
+                 k: torch.Tensor | None = None) -> Parts:
+        """The parts' gradients by autograd (the reference path). ``k`` (B,): the noise level the reward
+        is told (``Trajectory.k``; the paper's update guides noisy trajectories), None for a clean estimate."""
         with torch.enable_grad():
             leaf = tau.detach().requires_grad_(True)
-            _, shares, values = self._values(reward, leaf, per_term)
+            _, shares, values = self._values(reward, leaf, per_term, k=k)
             live = [(s, v) for s, v in zip(shares, values, strict=True) if v.requires_grad]
             if not live:
                 raise DmpcError("guidance is on but the reward does not depend differentiably on the trajectory")
