@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -66,9 +67,16 @@ def columns(policy: str | None) -> list[tuple[str, list[str]]]:
 
 
 def run_cell(task_file: str, overrides: list[str], out: Path) -> dict[str, Any]:
+    """The cell's summary: run now, or reused from ``out`` when a finished run there had these overrides
+    (an interrupted table resumes; a cell of another size, seed or weight in the same folder is re-run)."""
     summary = out / "summary.json"
-    if summary.is_file():  # a finished cell of an interrupted run
-        return json.loads(summary.read_text())
+    if summary.is_file():
+        done = json.loads(summary.read_text())
+        if done.get("overrides") == overrides:
+            return done
+        print(f"{out}: holds a run with other overrides ({' '.join(done.get('overrides') or [])}); running again",
+              flush=True)
+        shutil.rmtree(out)
     run_one(load_task(task_file, overrides), out, overrides)
     return json.loads(summary.read_text())
 
