@@ -70,14 +70,11 @@ def run_one(args: argparse.Namespace, E: int, extra: list[str] | None = None) ->
     planner = build_planner(task, load_task_checkpoint(task, task.spec.planner.device))
     clock = [0.0]
     model = planner.sampler.wrapper.model
-    rows = [0]  # denoiser rows run while counting
-    counting = [False]
+    rows = [0]  # denoiser rows run in the timed rollout
 
     def count(_module: Any, inputs: tuple[Any, ...]) -> None:
-        if counting[0]:
-            rows[0] += int(inputs[0].shape[0])
+        rows[0] += int(inputs[0].shape[0])
 
-    hook = model.register_forward_pre_hook(count)
     envs = [TimedEnv(robots.make(task.spec.robot, dict(task.spec.env)), clock) for _ in range(E)]
 
     def loop(seconds: float, seed: int) -> tuple[Any, dict[str, Any], float]:
@@ -94,10 +91,11 @@ def run_one(args: argparse.Namespace, E: int, extra: list[str] | None = None) ->
     if args.warmup > 0:
         loop(args.warmup, 1)
     clock[0] = 0.0
-    counting[0] = True
-    out, st, wall = loop(args.seconds, 0)
-    counting[0] = False
-    hook.remove()
+    hook = model.register_forward_pre_hook(count)  # after the warm-up: only the timed rollout counts
+    try:
+        out, st, wall = loop(args.seconds, 0)
+    finally:
+        hook.remove()
     L, D = model.length, model.dim
     flops = rows[0] * forward_flops(model, 16, L, D, planner.device) / 16
     gemm = gemm_gflops(planner.device)

@@ -12,12 +12,10 @@ import torch
 
 def timed_ms(fn: Callable[..., Any], *args: Any, device: torch.device, **kwargs: Any) -> float:
     """Milliseconds of ``fn(*args, **kwargs)`` on ``device``: the device drained before and after the call."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+    sync(device)
     t = time.perf_counter()
     fn(*args, **kwargs)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+    sync(device)
     return (time.perf_counter() - t) * 1e3
 
 
