@@ -26,7 +26,9 @@ normalizer's mean state. When the layout has a ``command`` field its columns are
 the ``--commands`` sequence, one entry per ``--switch-every`` ticks.
 
 Latency is the wall time of one ``sampler.plan`` call as the controller records it (CUDA is
-synchronized); the first ``--skip-plans`` plans (warm-up) are left out. ``warm p50 / p99`` are the
+synchronized); the first ``--skip-plans`` plans (warm-up) are left out. With a compiled path the
+plans are recorded as whole graphs (:mod:`dmpc.recorded_plan`, as ``build_planner`` does) before the
+clock starts; ``--no-record-plans`` plans operator by operator, for the before / after ratio. ``warm p50 / p99`` are the
 steady state (the warm-started plans only, as the paper reports it, leaving out the cold plans of
 resets and command changes); ``p50 / p99`` are over all plans. ``--mode lockstep`` (the
 default) computes each plan synchronously; ``--mode realtime`` runs the loop at ``--rate`` Hz with
@@ -67,6 +69,7 @@ from dmpc.diffusion.compiled import CHECKED_CALLS, COMPILE_MODES, CompiledDenois
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout, Trajectory
 from dmpc.mpc import MPCController
+from dmpc.recorded_plan import PlanRecorder
 
 
 @dataclass(frozen=True)
@@ -248,8 +251,11 @@ def run_config(setup: Setup, cfg: Config, args: argparse.Namespace, gemm: float)
         raise DmpcError(f"config {cfg.name}: m={cfg.cache_skip} needs more than {scheduler.num_inference_steps} steps")
     sampler = setup.make_sampler(scheduler)
     model, E = setup.wrapper.model, args.envs
-    sampler.reward_gradient.trace = isinstance(model, CompiledDenoiser)  # as build_planner: compiled, recorded
+    compiled = isinstance(model, CompiledDenoiser)  # as build_planner: compiled, so gradients and plans recorded
+    sampler.reward_gradient.trace = compiled
+    sampler.recorder = PlanRecorder() if compiled and args.record_plans else None
     sampler.prepare_guidance(E)
+    sampler.prepare_plans(E, cfg.cache_skip)  # recorded and checked before the clock starts
     B, L, D = E * sampler.n_candidates, setup.horizon + 1, setup.layout.dim
     device = setup.wrapper.device
     floor_ms = forward_flops(model, B, L, D, device) / gemm / 1e6
@@ -385,6 +391,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compile", nargs="+", choices=list(COMPILE_MODES), default=["auto"],
                     help="the denoiser's inference path(s) (planner.compile; auto = trace); with several, each "
                          "config runs under each in turn and the table adds their warm p50 ratio")
+    ap.add_argument("--record-plans", action=argparse.BooleanOptionalAction, default=True,
+                    help="record whole plans as graphs, as build_planner does (--no-record-plans: op by op)")
     ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
                     help="torch.profiler over the ticks after the warm-up: print the top ROWS ops (0: off)")
     toy = ap.add_argument_group("toy model")

@@ -20,11 +20,15 @@ same run (the batching gain). Each row also gives plan ms per env-plan (plan ms 
 ``--baseline KEY=VALUE ...`` also runs every E with those overrides added (right after the E's own
 run) and adds ``/ baseline``: the row's env-steps/s over the baseline's, from the same run.
 
+The planner records its plans as whole graphs before the clock starts (``prepare_plans``, as the
+realtime clock does; at most 64 rows, so E <= 4 at N = 16); ``--no-record-plans`` plans operator by
+operator.
 The model's arithmetic bounds the rate: every row counts the rows the denoiser ran in the timed
-rollout (a forward pre-hook) times its FLOPs per row (torch's FlopCounterMode), and measures this
-machine's GEMM rate (one 256^3 float32 matmul) with the run's torch threads. ``model GFLOP/s`` is
-that arithmetic over the plan time; ``FLOP bound`` = E x ticks / (model FLOPs / GEMM rate), the
-env-steps/s if the model ran at the GEMM rate and nothing else (no simulator, no guidance) cost time.
+rollout (from its cold and warm plans: steps x E N, plus E for a warm plan's prior tail) times its
+FLOPs per row (torch's FlopCounterMode), and measures this machine's GEMM rate (one 256^3 float32
+matmul) with the run's torch threads. ``model GFLOP/s`` is that arithmetic over the plan time;
+``FLOP bound`` = E x ticks / (model FLOPs / GEMM rate), the env-steps/s if the model ran at the GEMM
+rate and nothing else (no simulator, no guidance) cost time.
 ``planner.cpu_threads=2`` (``--override``) plans with both cores of a 2-core machine: lockstep runs
 give the same actions with 1 or 2 threads, but on a busy machine 2 threads can be far slower.
 """
@@ -68,12 +72,13 @@ def run_one(args: argparse.Namespace, E: int, extra: list[str] | None = None) ->
     task = load_task(args.task, [*args.override, *(extra or []), f"run.num_envs={E}"])
     check_env(task)
     planner = build_planner(task, load_task_checkpoint(task, task.spec.planner.device))
+    spec = task.spec.planner
+    if args.record_plans:
+        planner.sampler.prepare_plans(E, spec.cache_skip)  # whole plans recorded before the clock, as realtime does
+    else:
+        planner.sampler.recorder = None
     clock = [0.0]
     model = planner.sampler.wrapper.model
-    rows = [0]  # denoiser rows run in the timed rollout
-
-    def count(_module: Any, inputs: tuple[Any, ...]) -> None:
-        rows[0] += int(inputs[0].shape[0])
 
     envs = [TimedEnv(robots.make(task.spec.robot, dict(task.spec.env)), clock) for _ in range(E)]
 
@@ -91,12 +96,15 @@ def run_one(args: argparse.Namespace, E: int, extra: list[str] | None = None) ->
     if args.warmup > 0:
         loop(args.warmup, 1)
     clock[0] = 0.0
-    hook = model.register_forward_pre_hook(count)  # after the warm-up: only the timed rollout counts
-    try:
-        out, st, wall = loop(args.seconds, 0)
-    finally:
-        hook.remove()
+    out, st, wall = loop(args.seconds, 0)
     L, D = model.length, model.dim
+    # the denoiser rows of the timed rollout: a cold plan runs every step at B = E N, a warm one the steps
+    # left after the m cached ones and its prior tail at B = E (counted from the plans: a recorded plan runs
+    # the model inside its graph, where no hook sees it)
+    cold, warm = int(st["cold_plans"]), int(st["plans"]) - int(st["cold_plans"])
+    n, B = planner.sampler.scheduler.num_inference_steps, E * spec.n_candidates
+    tail = E if planner.sampler.warm_tail == "prior" else 0
+    rows = [cold * n * B + warm * ((n - spec.cache_skip) * B + tail)]
     flops = rows[0] * forward_flops(model, 16, L, D, planner.device) / 16
     gemm = gemm_gflops(planner.device)
     ticks, plans = out.ticks, int(st["plans"])
@@ -124,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds timed per E")
     ap.add_argument("--warmup", type=float, default=0.4, help="simulated seconds of an untimed first rollout")
     ap.add_argument("--baseline", nargs="*", default=[], help="overrides of a baseline run per E (same run ratios)")
+    ap.add_argument("--record-plans", action=argparse.BooleanOptionalAction, default=True,
+                    help="record whole plans before the clock (--no-record-plans: plan op by op)")
     args = ap.parse_args(argv)
     try:
         if any(e < 1 for e in args.envs) or args.seconds <= 0:

@@ -55,17 +55,20 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Hashable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import torch
 
 from dmpc.constraints.base import ConstraintSet, all_finite
+from dmpc.diffusion.compiled import recording
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 from dmpc.errors import DmpcError, NonFiniteError
 from dmpc.layout import Layout, Trajectory
+from dmpc.recorded_plan import MAX_ROWS, RECORD_AFTER, PlanRecorder
 from dmpc.rewards.composite import RewardShapeError, gradient_problems
 from dmpc.rewards.gradient import CHECKED_CALLS, RewardGradient
 
@@ -111,6 +114,7 @@ class PlanResult:
     best_index: torch.Tensor | None = None  # (E,) long, argmax of candidate_rewards
     steps: int = 0  # denoising steps actually run (= model calls)
     timesteps: tuple[int, ...] = ()  # the diffusion steps k visited, in order
+    recording_ms: float = 0.0  # of this call's time, what it spent recording or checking its graph (not planning)
 
 
 class DiffusionSampler:
@@ -129,6 +133,9 @@ class DiffusionSampler:
         guidance_norm, guidance_schedule, guidance_substeps, guidance_last_step: the ``x0`` /
             ``universal`` knobs (the paper's update ignores them).
         projection: project onto ``constraints`` (3); has no effect when ``constraints`` is None.
+        trace_reward_gradient: record the guidance gradient (:mod:`dmpc.rewards.gradient`).
+        record_plans: record each kind of plan as one graph and replay it (:mod:`dmpc.recorded_plan`;
+            the same plans bit for bit); ``recorder`` is None without.
 
     When the sampler is built, every reward term is checked for a gradient with respect to the
     trajectory (:func:`dmpc.rewards.composite.gradient_problems`): with guidance on, a term without
@@ -157,6 +164,7 @@ class DiffusionSampler:
         guidance_substeps: int = 2,
         guidance_last_step: bool = False,
         trace_reward_gradient: bool = False,
+        record_plans: bool = False,
     ) -> None:
         if layout.dim != wrapper.dim:
             raise DmpcError(f"layout has D = {layout.dim} columns but the model was built for {wrapper.dim}")
@@ -201,6 +209,10 @@ class DiffusionSampler:
         self.guidance_substeps = guidance_substeps
         self.guidance_last_step = bool(guidance_last_step)
         self.reward_gradient = RewardGradient(layout, dt, trace=trace_reward_gradient)
+        self.recorder: PlanRecorder | None = PlanRecorder() if record_plans else None
+        self._record_after = RECORD_AFTER
+        self._record_refs: dict[Hashable, tuple[Any, ...]] = {}  # keeps the keyed objects alive (their ids)
+        self._term_names: dict[Hashable, list[str]] = {}  # the reward's term names per recorded signature
         self.projection = bool(projection)
         self.state_dim = len(state_idx)
         contiguous = state_idx == list(range(state_idx[0], state_idx[0] + len(state_idx)))
@@ -351,7 +363,8 @@ class DiffusionSampler:
             x0 = x0 + step * d
         return x0, finite
 
-    def prior_tail(self, s0: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    def prior_tail(self, s0: torch.Tensor, generator: torch.Generator | None,
+                   noise: torch.Tensor | None = None) -> torch.Tensor:
         """(E, S) -> (B, L, D) normalized: the model's x0 prediction from noise at the schedule's first step.
 
         One prediction per environment, the initial state imposed on row 0 of the noise so that it
@@ -360,12 +373,14 @@ class DiffusionSampler:
         the N candidates. The model and the reward gradient run on the E rows, not B: the N copies of
         an environment are equal, and a reward scores each row on its own, so guiding the copies one
         by one would repeat the same work N times.
-        Used to fill the rows of a warm start that the shifted plan does not cover.
+        Used to fill the rows of a warm start that the shifted plan does not cover. ``noise`` (E, L, D):
+        the noise to start from (drawn from ``generator`` when None).
         """
         wrapper, N = self.wrapper, self.n_candidates
         E, L, D = s0.shape[0], self.length, self.layout.dim
         s0 = s0.to(wrapper.dtype)
-        noise = torch.randn((E, L, D), generator=generator, device=s0.device, dtype=wrapper.dtype)
+        if noise is None:
+            noise = torch.randn((E, L, D), generator=generator, device=s0.device, dtype=wrapper.dtype)
         x = wrapper.normalize(self._impose_s0(wrapper.unnormalize(noise), s0))
         k = self.scheduler.timesteps_from(0)[0]
         if not self._tail_by_candidate:
@@ -417,29 +432,82 @@ class DiffusionSampler:
         and the remaining ``num_inference_steps - m`` steps run. (Shifting the previous plan in
         time is the caller's job.) ``warm_rows``: how many leading rows of the warm start are real
         (None: all); with ``warm_tail="prior"`` the others are replaced by :meth:`prior_tail`.
-        A seeded ``generator`` (on s0's device) makes the plan repeatable.
+        A seeded ``generator`` (on s0's device) makes the plan repeatable. With a ``recorder`` the
+        loop runs as one recorded graph (the same numbers; :mod:`dmpc.recorded_plan`).
         Raises NonFinitePlanError when the model, the reward or its gradient goes NaN/inf.
         """
         self._check_inputs(s0, warm_start, skip_steps, generator, warm_rows)
+        dtype, L = self.wrapper.dtype, self.length
+        timesteps = self.scheduler.timesteps_from(skip_steps)
+        warm = warm_start is not None
+        tail = warm and warm_rows is not None and warm_rows < L and self.warm_tail == "prior"
+        inputs = [s0.to(dtype)]
+        if warm_start is not None:
+            inputs += [warm_start.to(dtype), torch.tensor(L if warm_rows is None else warm_rows, device=s0.device)]
+        inputs += self._draws(s0.shape[0], tail, timesteps, generator, s0.device)
+
+        def run(*args: torch.Tensor, recording: bool = False) -> tuple[torch.Tensor, ...]:
+            tau, out, ok_model, ok_grad = self._denoise(timesteps, warm, tail, args, recording=recording)
+            terms = self._term_tensors(out, tau.shape[0])
+            self._term_names[key] = list(terms)
+            return (tau, out.total, ok_model, ok_grad, *terms.values())
+
+        def traced(*args: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            with self._recording():
+                return run(*args, recording=True)
+
+        key = self._record_key(s0.shape[0], warm, tail, timesteps, dtype, s0.device)
+        overhead_ms = 0.0
+        if self.recorder is not None and self._recordable(s0.shape[0]):
+            outputs = self.recorder.run(key, traced, run, tuple(inputs), record_after=self._record_after)
+            overhead_ms = self.recorder.last_overhead_s * 1e3
+            if not bool(torch.stack(outputs[2:4]).all()):  # a failed replay: the eager plan raises its own error
+                outputs = run(*inputs)
+        else:
+            outputs = run(*inputs)
+        tau, total, ok_model, ok_grad, *values = outputs
+        result = self._rank(tau, total, dict(zip(self._term_names[key], values, strict=True)), ok_model, ok_grad,
+                            timesteps, s0.shape[0])
+        result.recording_ms = overhead_ms
+        return result
+
+    def _draws(self, E: int, tail: bool, timesteps: list[int], generator: torch.Generator | None,
+               device: torch.device) -> list[torch.Tensor]:
+        """The plan's random numbers, in the order its steps use them: the initial noise (B, L, D), the prior
+        tail's (E, L, D) when ``tail``, then one (B, L, D) per reverse step that adds noise."""
+        B, L, D = E * self.n_candidates, self.length, self.layout.dim
+        shapes = [(B, L, D)] + ([(E, L, D)] if tail else [])
+        shapes += [(B, L, D) for k in timesteps if self.scheduler.adds_noise(k)]
+        return [torch.randn(shape, generator=generator, device=device, dtype=self.wrapper.dtype) for shape in shapes]
+
+    def _denoise(self, timesteps: list[int], warm: bool, tail: bool, inputs: tuple[torch.Tensor, ...], *,
+                 recording: bool = False) -> tuple[torch.Tensor, Any, torch.Tensor, torch.Tensor]:
+        """Steps 0-5 of a plan: (tau (B, L, D) physical, the reward of tau, model finite, gradient finite).
+
+        ``inputs``: s0 (E, S); with ``warm`` the warm start (E, L, D) and its real rows (0-dim); then
+        :meth:`_draws`. ``recording``: the projection without host-side checks (see recorded_plan)."""
         wrapper, sch, N = self.wrapper, self.scheduler, self.n_candidates
-        E, L, D = s0.shape[0], self.length, self.layout.dim
-        B = E * N
-        device, dtype = s0.device, wrapper.dtype
-        timesteps = sch.timesteps_from(skip_steps)
-        s0_rep = s0.to(dtype).repeat_interleave(N, dim=0)  # (B, S)
+        it = iter(inputs)
+        s0 = next(it)
+        warm_start, warm_rows = (next(it), next(it)) if warm else (None, None)
+        noise = next(it)
+        tail_noise = next(it) if tail else None
+        step_noise = list(it)
+        L = self.length
+        s0_rep = s0.repeat_interleave(N, dim=0)  # (B, S)
         guide = self.guidance and self.guidance_scale > 0.0
         project = self.projection and self.constraints is not None
-        ok_model = torch.ones((), dtype=torch.bool, device=device)
-        ok_grad = torch.ones((), dtype=torch.bool, device=device)
+        ok_model = torch.ones((), dtype=torch.bool, device=s0.device)
+        ok_grad = torch.ones((), dtype=torch.bool, device=s0.device)
 
         # 0. initialise tau^K: N(0, I) in normalized space, or the warm start noised to timesteps[0]
-        noise = torch.randn((B, L, D), generator=generator, device=device, dtype=dtype)
         if warm_start is None:
             x = noise
         else:
-            x0_warm = wrapper.normalize(warm_start.to(dtype)).repeat_interleave(N, dim=0)  # (B, L, D)
-            if warm_rows is not None and warm_rows < L and self.warm_tail == "prior":  # 0a. regrow the tail
-                x0_warm = torch.cat([x0_warm[:, :warm_rows], self.prior_tail(s0, generator)[:, warm_rows:]], 1)
+            x0_warm = wrapper.normalize(warm_start).repeat_interleave(N, dim=0)  # (B, L, D)
+            if tail:  # 0a. regrow the tail: rows warm_rows.. from the prior
+                row = torch.arange(L, device=s0.device).view(1, L, 1)
+                x0_warm = torch.where(row < warm_rows, x0_warm, self.prior_tail(s0, None, noise=tail_noise))
             x = sch.add_noise(x0_warm, noise, timesteps[0])
         tau = self._impose_s0(wrapper.unnormalize(x), s0_rep)  # (B, L, D) physical
 
@@ -450,7 +518,8 @@ class DiffusionSampler:
             x0_pred, finite = self.predict(x_k, k, s0_rep)  # (B, L, D) normalized
             ok_model &= all_finite(x0_pred)
             ok_grad &= finite
-            tau = wrapper.unnormalize(sch.step(x0_pred, k, x_k, generator))  # (B, L, D) physical, step k_prev
+            z = step_noise.pop(0) if sch.adds_noise(k) else None
+            tau = wrapper.unnormalize(sch.step(x0_pred, k, x_k, noise=z))  # (B, L, D) physical, step k_prev
 
             # 2. the paper's guidance: tau += lambda * Sigma_k * scale^2 * grad R(tau)   (skipped where Sigma_k = 0)
             if paper:
@@ -458,7 +527,9 @@ class DiffusionSampler:
                 ok_grad &= finite
 
             # 3. projection onto C
-            if project:
+            if project and recording:
+                tau = self.constraints.project_recordable(tau)  # type: ignore[union-attr]
+            elif project:
                 try:
                     tau = self.constraints.project(tau)  # type: ignore[union-attr]
                 except Exception as exc:  # a solver choking on NaN input is a non-finite plan, not a bug
@@ -469,9 +540,25 @@ class DiffusionSampler:
             # 4. re-impose the initial state on the state columns of step 0
             tau = self._impose_s0(tau.clone() if project else tau, s0_rep)
 
-        # 5. rank the N candidates of each environment by R(tau^0)
-        out = self._evaluate(tau, None)
-        total = out.total.detach()
+        # 5. the reward of every candidate, for the ranking
+        return tau, self._evaluate(tau, None), ok_model, ok_grad
+
+    @staticmethod
+    def _term_tensors(out: Any, B: int) -> dict[str, torch.Tensor]:
+        """The reward's per-term values, each a (B,) tensor (DmpcError naming a term that is not)."""
+        terms: dict[str, torch.Tensor] = {}
+        for name, v in dict(getattr(out, "terms", None) or {}).items():
+            if not isinstance(v, torch.Tensor) or v.shape != (B,):
+                raise DmpcError(f"reward term '{name}' must be a ({B},) tensor, got "
+                                f"{tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__}")
+            terms[name] = v
+        return terms
+
+    def _rank(self, tau: torch.Tensor, total: torch.Tensor, terms: dict[str, torch.Tensor], ok_model: torch.Tensor,
+              ok_grad: torch.Tensor, timesteps: list[int], E: int) -> PlanResult:
+        """The N candidates of each environment ranked by their reward; NonFinitePlanError on a NaN/inf flag."""
+        N, L, D = self.n_candidates, self.length, self.layout.dim
+        total = total.detach()
         flags = torch.stack([ok_model, ok_grad, all_finite(tau), all_finite(total)]).tolist()
         if not all(flags):
             where = ["the model's x0 prediction", "the reward gradient", "the trajectory", "the reward"]
@@ -480,17 +567,12 @@ class DiffusionSampler:
         cand = tau.view(E, N, L, D)
         cand_r = total.view(E, N)
         best = cand_r.argmax(dim=1)  # (E,)
-        rows = torch.arange(E, device=device)
-        cand_terms: dict[str, torch.Tensor] = {}
-        for name, v in dict(getattr(out, "terms", None) or {}).items():
-            if not isinstance(v, torch.Tensor) or v.shape != (B,):
-                raise DmpcError(f"reward term '{name}' must be a ({B},) tensor, got "
-                                f"{tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__}")
-            cand_terms[name] = v.detach().view(E, N)
+        rows = torch.arange(E, device=tau.device)
+        cand_terms = {name: v.detach().view(E, N) for name, v in terms.items()}
         if self.constraints is not None:
             cand_v = self.constraints.violation(tau).view(E, N)
         else:
-            cand_v = torch.zeros((E, N), dtype=dtype, device=device)
+            cand_v = torch.zeros((E, N), dtype=tau.dtype, device=tau.device)
         return PlanResult(
             trajectory=cand[rows, best],
             reward=cand_r[rows, best],
@@ -504,3 +586,59 @@ class DiffusionSampler:
             steps=len(timesteps),
             timesteps=tuple(timesteps),
         )
+
+    # -- the recorded plan ----------------------------------------------------------------------
+    def _recordable(self, num_envs: int) -> bool:
+        """recorded_plan's conditions: at most MAX_ROWS rows, a projection (if any) that is a fixed sequence of
+        operations, and a reward gradient that did not already fail to record (the same operators would)."""
+        return num_envs * self.n_candidates <= MAX_ROWS and self.reward_gradient.failure is None and not (
+            self.projection and self.constraints is not None and not getattr(self.constraints, "recordable", False))
+
+    def _record_key(self, E: int, warm: bool, tail: bool, timesteps: list[int], dtype: torch.dtype,
+                    device: torch.device) -> Hashable:
+        """Everything a recorded plan bakes in: shapes, steps and every setting and object the loop reads."""
+        objects = (self.reward, self.constraints, self.scheduler, self.wrapper)
+        weights = getattr(self.reward, "weights", None)
+        key = (E, warm, tail, tuple(timesteps), dtype, str(device), tuple(id(o) for o in objects),
+               tuple(sorted(weights.items())) if isinstance(weights, dict) else None,
+               self.n_candidates, self.guidance, self.guidance_scale, self.guidance_mode, self.guidance_norm,
+               self.guidance_schedule, self.guidance_substeps, self.guidance_last_step, self.projection,
+               self.warm_tail, self._tail_by_candidate)
+        self._record_refs.setdefault(key, objects)  # alive while keyed, so their ids are not reused
+        return key
+
+    @contextmanager
+    def _recording(self) -> Iterator[None]:
+        """What recording needs: the model's eager operators, the reward gradient by autograd, no NaN syncs."""
+        grad, reward = self.reward_gradient, self.reward
+        trace, check = grad.trace, getattr(reward, "check_finite", None)
+        grad.trace = False
+        if check is not None:
+            reward.check_finite = False  # type: ignore[attr-defined]  # a host sync; the plan's flags check it
+        try:
+            with recording():
+                yield
+        finally:
+            grad.trace = trace
+            if check is not None:
+                reward.check_finite = check  # type: ignore[attr-defined]
+
+    def prepare_plans(self, num_envs: int = 1, skip_steps: int = 0) -> None:
+        """Record and check the cold plan and (``skip_steps`` > 0) the warm-started one for ``num_envs`` envs
+        now, from the prior's mean state, so that the first plans of a run do not pay for it."""
+        if self.recorder is None or not self._recordable(num_envs):
+            return
+        state = self.layout.indices("state")
+        s0 = self.wrapper.normalizer.offset.detach()[state].to(self.wrapper.dtype).expand(num_envs, -1).clone()
+        gen = torch.Generator(device=self.wrapper.device).manual_seed(0)
+        self._record_after = 1
+        try:
+            for _ in range(CHECKED_CALLS + 1):
+                cold = self.plan(s0, generator=gen)
+            for _ in range(CHECKED_CALLS + 1 if skip_steps > 0 else 0):
+                self.plan(s0, warm_start=cold.trajectory, skip_steps=skip_steps, generator=gen,
+                          warm_rows=max(1, self.length // 2))
+        except Exception:  # noqa: BLE001 - a plan that fails here fails in the run, where it is reported
+            return
+        finally:
+            self._record_after = RECORD_AFTER

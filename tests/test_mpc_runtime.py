@@ -620,7 +620,8 @@ def test_latency_benchmark_runs(capsys: pytest.CaptureFixture[str], repo: object
     try:
         spec.loader.exec_module(bench)
         rc = bench.main(["--train-steps", "0", "--ticks", "40", "--switch-every", "20", "--skip-plans", "0",
-                         "--candidates", "2", "--configs", "A", "C", "E", "--threads", "1"])
+                         "--candidates", "2", "--configs", "A", "C", "E", "--threads", "1",
+                         "--no-record-plans"])  # recording is tested in test_recorded_plan.py (seconds here)
     finally:
         torch.set_num_threads(threads)
         sys.modules.pop(spec.name, None)
@@ -652,7 +653,7 @@ def test_throughput_benchmark_counts_the_model_rows(repo: object, monkeypatch: p
     try:
         spec.loader.exec_module(bench)
         args = bench.argparse.Namespace(task="tasks/walk.yaml", override=["planner.n_candidates=4"], seconds=0.2,
-                                        warmup=0.0)
+                                        warmup=0.0, record_plans=False)  # the row count is the same recorded
         row = bench.run_one(args, 2)
     finally:
         torch.set_num_threads(threads)

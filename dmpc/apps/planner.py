@@ -185,8 +185,10 @@ def build_planner(task: Task, loaded: LoadedCheckpoint, *, record: bool = True) 
     """Bind the task's rewards and constraints to the checkpoint's layout and make the sampler.
 
     With ``planner.compile`` other than ``eager`` the denoiser is traced (or compiled) and, when
-    ``record``, the reward gradient guidance follows is recorded (:mod:`dmpc.rewards.gradient`), both
-    now rather than in the first plans. ``record=False`` (``dmpc validate``: one plan) keeps autograd.
+    ``record``, the reward gradient guidance follows is recorded now (:mod:`dmpc.rewards.gradient`),
+    and plans are recorded as whole graphs (:mod:`dmpc.recorded_plan`): now for the realtime clock,
+    else once a kind of plan recurs. ``record=False`` (``dmpc validate``: one plan) keeps autograd and
+    plans op by op.
     """
     p = task.spec.planner
     if p.horizon != loaded.horizon:
@@ -209,8 +211,11 @@ def build_planner(task: Task, loaded: LoadedCheckpoint, *, record: bool = True) 
         loaded.dt, n_candidates=p.n_candidates, guidance_scale=p.guidance_scale, guidance=p.guidance,
         projection=p.projection, warm_tail=p.warm_tail, guidance_mode=p.guidance_mode,
         guidance_norm=p.guidance_norm, guidance_schedule=p.guidance_schedule, guidance_substeps=p.guidance_substeps,
-        guidance_last_step=p.guidance_last_step, trace_reward_gradient=record and resolve_mode(p.compile) != "eager")
+        guidance_last_step=p.guidance_last_step, trace_reward_gradient=record and resolve_mode(p.compile) != "eager",
+        record_plans=record and resolve_mode(p.compile) != "eager")
     sampler.prepare_guidance(task.spec.run.num_envs)
+    if task.spec.run.clock == "realtime":  # recording mid-run would cost deadlines; lockstep records when hot
+        sampler.prepare_plans(task.spec.run.num_envs, p.cache_skip)
     return Planner(sampler=sampler, objective=objective, layout=loaded.layout, horizon=loaded.horizon,
                    dt=loaded.dt, device=device)
 

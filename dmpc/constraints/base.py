@@ -31,6 +31,17 @@ class ConstraintSet(ABC):
     def check_feasible(self) -> None:
         """Raise DmpcError when C is empty. Called once when the task loads."""
 
+    @property
+    def recordable(self) -> bool:
+        """True when :meth:`project_recordable` exists: the projection as a fixed sequence of tensor
+        operations, so that a plan can be recorded as one graph (:mod:`dmpc.recorded_plan`)."""
+        return False
+
+    def project_recordable(self, tau: torch.Tensor) -> torch.Tensor:
+        """:meth:`project` without its host-side checks (no NaN test, no branch on values): the same output
+        for finite input, NaN carried through for the plan's own check. Only where :attr:`recordable`."""
+        raise NotImplementedError(f"{self.name}: no recordable projection")
+
 
 def all_finite(x: torch.Tensor) -> torch.Tensor:
     """0-dim bool tensor: no NaN/inf in ``x`` (no host sync). Same answer as ``torch.isfinite(x).all()``,

@@ -60,6 +60,14 @@ class Box(ExpressibleSet):
         """Closed form: clamp (Euclidean), or the forward sequential clamp when ``rate`` is set."""
         self.sel.check_tau(tau)
         require_finite(tau, self.name)
+        return self.project_recordable(tau)
+
+    @property
+    def recordable(self) -> bool:
+        return True
+
+    def project_recordable(self, tau: torch.Tensor) -> torch.Tensor:
+        """The clamps of :meth:`project` without its NaN check (a fixed sequence of operations)."""
         with torch.no_grad():
             x = self._cols(tau.detach())
             lo, hi = self._bounds(x)

@@ -28,8 +28,10 @@ mode (the traced graph is the eval-mode forward, and nothing here is differentia
 from __future__ import annotations
 
 import sys
+import threading
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Literal, get_args
 
 import torch
@@ -48,6 +50,21 @@ CPU_CHUNK = 128
 
 Forward = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 Signature = tuple[int, torch.dtype, torch.device]
+
+
+_recording = threading.local()  # .on: this thread is recording its callers' operations (see recording())
+
+
+@contextmanager
+def recording() -> Iterator[None]:
+    """Within it, on this thread, every CompiledDenoiser runs its eager module (in the same CPU chunks) instead
+    of its graph, so that a caller recording its own operations (:mod:`dmpc.recorded_plan`) sees the forward's."""
+    before = getattr(_recording, "on", False)
+    _recording.on = True
+    try:
+        yield
+    finally:
+        _recording.on = before
 
 
 def resolve_mode(mode: str) -> str:
@@ -85,13 +102,14 @@ class CompiledDenoiser(Denoiser):
         if self.mode == "eager" or torch.is_grad_enabled() or self.eager.training:
             return self.eager(x_k, k)
         self.check_input(x_k, k)
+        run = self.eager if getattr(_recording, "on", False) else self._forward  # the same operators, bit for bit
         B = x_k.shape[0]
         if x_k.device.type == "cpu" and B > CPU_CHUNK:
             out = torch.empty_like(x_k)
             for i in range(0, B, CPU_CHUNK):
-                out[i:i + CPU_CHUNK] = self._forward(x_k[i:i + CPU_CHUNK], k[i:i + CPU_CHUNK])
+                out[i:i + CPU_CHUNK] = run(x_k[i:i + CPU_CHUNK], k[i:i + CPU_CHUNK])
             return out
-        return self._forward(x_k, k)
+        return run(x_k, k)
 
     def _forward(self, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         sig = (int(x_k.shape[0]), x_k.dtype, x_k.device)

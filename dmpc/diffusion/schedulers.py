@@ -197,9 +197,26 @@ class Scheduler(abc.ABC):
         return k
 
     @abc.abstractmethod
-    def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor,
-             generator: torch.Generator | None = None) -> torch.Tensor:
-        """One reverse step from ``k`` to ``prev_timestep(k)``: (B, L, W) normalized x0_pred and x_k -> x."""
+    def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor, generator: torch.Generator | None = None,
+             noise: torch.Tensor | None = None) -> torch.Tensor:
+        """One reverse step from ``k`` to ``prev_timestep(k)``: (B, L, W) normalized x0_pred and x_k -> x.
+
+        A step that adds noise (``adds_noise(k)``) adds ``noise`` when given (x_k's shape, N(0, I)), else
+        draws it from ``generator``; the others ignore both."""
+
+    def adds_noise(self, k: int) -> bool:
+        """True when the reverse step from ``k`` draws noise (its variance is positive)."""
+        return self._step_variance(self._check_step(k)) > 0.0
+
+    def _step_variance(self, k: int) -> float:
+        return self.posterior_variance(k)
+
+    def _noise(self, x_k: torch.Tensor, generator: torch.Generator | None, noise: torch.Tensor | None) -> torch.Tensor:
+        if noise is None:
+            return self._noise_like(x_k, generator)
+        if noise.shape != x_k.shape:
+            raise DmpcError(f"noise must be shaped like x_k {tuple(x_k.shape)}, got {tuple(noise.shape)}")
+        return noise
 
     @abc.abstractmethod
     def to_config(self) -> dict[str, Any]:
@@ -218,15 +235,15 @@ class DDPMScheduler(Scheduler):
         super().__init__(num_steps, beta_schedule, beta_start, beta_end, clip_sample)
         self.set_timesteps(list(range(num_steps, 0, -1)))
 
-    def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor,
-             generator: torch.Generator | None = None) -> torch.Tensor:
+    def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor, generator: torch.Generator | None = None,
+             noise: torch.Tensor | None = None) -> torch.Tensor:
         """One reverse step k -> k-1.  x0_pred, x_k: (B, L, D) normalized -> x_{k-1}: (B, L, D)."""
         k = self._check_step(k)
         c0, ck, var = self.posterior_coefficients(k)
         mean = c0 * self._clip(x0_pred) + ck * x_k
         if var <= 0.0:
             return mean
-        return mean + math.sqrt(var) * self._noise_like(x_k, generator)
+        return mean + math.sqrt(var) * self._noise(x_k, generator, noise)
 
     def to_config(self) -> dict[str, Any]:
         return {"class": "DDPMScheduler", "num_steps": self.num_train_steps, "beta_schedule": self.beta_schedule,
@@ -262,19 +279,22 @@ class DDIMScheduler(Scheduler):
         ratio = num_train_steps / n
         self.set_timesteps([int(math.floor(num_train_steps - i * ratio + 0.5)) for i in range(n)])
 
-    def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor,
-             generator: torch.Generator | None = None) -> torch.Tensor:
+    def step(self, x0_pred: torch.Tensor, k: int, x_k: torch.Tensor, generator: torch.Generator | None = None,
+             noise: torch.Tensor | None = None) -> torch.Tensor:
         """One reverse step k -> prev_timestep(k).  x0_pred, x_k: (B, L, D) normalized."""
         k = self._check_step(k)
         p = self._prev[k]
         a_k, a_p = self._abar[k], self._abar[p]
         x0 = self._clip(x0_pred)
         eps = (x_k - math.sqrt(a_k) * x0) / math.sqrt(1.0 - a_k)
-        var = self.eta**2 * self.posterior_variance(k)
+        var = self._step_variance(k)
         out = math.sqrt(a_p) * x0 + math.sqrt(max(1.0 - a_p - var, 0.0)) * eps
         if var <= 0.0:
             return out
-        return out + math.sqrt(var) * self._noise_like(x_k, generator)
+        return out + math.sqrt(var) * self._noise(x_k, generator, noise)
+
+    def _step_variance(self, k: int) -> float:
+        return self.eta**2 * self.posterior_variance(k)
 
     def to_config(self) -> dict[str, Any]:
         return {"class": "DDIMScheduler", "num_train_steps": self.num_train_steps,

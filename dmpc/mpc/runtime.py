@@ -399,7 +399,8 @@ class MPCController(Closeable):
         return True
 
     def stats(self) -> dict[str, Any]:
-        """Counters since the last reset and plan latency (ms, wall clock of ``sampler.plan``).
+        """Counters since the last reset and plan latency (ms, wall clock of ``sampler.plan``, less the time
+        the call spent recording its plan as a graph: ``PlanResult.recording_ms``).
 
         ``latency_ms`` has one sample per consumed plan (non-finite ones included; a plan still in
         flight is not counted yet), ``latency_cold`` says which of them were cold.
@@ -545,7 +546,7 @@ class MPCController(Closeable):
                 traj = traj.detach().to(buffer_dev)
             except BaseException as exc:  # noqa: BLE001 - handed to the control thread, which re-raises all but NaN
                 result, traj, error = None, None, exc
-            latency = (time.perf_counter() - t0) * 1e3
+            latency = (time.perf_counter() - t0) * 1e3 - float(getattr(result, "recording_ms", 0.0) or 0.0)
             return _Outcome(trajectory=traj, finite=finite, result=result, error=error, latency_ms=latency)
 
         return run
