@@ -589,10 +589,14 @@ class DiffusionSampler:
 
     # -- the recorded plan ----------------------------------------------------------------------
     def _recordable(self, num_envs: int) -> bool:
-        """recorded_plan's conditions: at most MAX_ROWS rows, a projection (if any) that is a fixed sequence of
-        operations, and a reward gradient that did not already fail to record (the same operators would)."""
-        return num_envs * self.n_candidates <= MAX_ROWS and self.reward_gradient.failure is None and not (
-            self.projection and self.constraints is not None and not getattr(self.constraints, "recordable", False))
+        """recorded_plan's conditions: at most MAX_ROWS rows, a model in eval mode (dropout draws from no
+        generator), a projection (if any) that is a fixed sequence of operations, and a reward gradient that
+        did not already fail to record (the same operators would)."""
+        model = getattr(self.wrapper.model, "eager", self.wrapper.model)  # a CompiledDenoiser runs its module
+        return (num_envs * self.n_candidates <= MAX_ROWS and not model.training
+                and self.reward_gradient.failure is None
+                and not (self.projection and self.constraints is not None
+                         and not getattr(self.constraints, "recordable", False)))
 
     def _record_key(self, E: int, warm: bool, tail: bool, timesteps: list[int], dtype: torch.dtype,
                     device: torch.device) -> Hashable:

@@ -1,8 +1,8 @@
 """A whole plan recorded as one graph (dmpc/recorded_plan.py): the eager plan bit for bit, its fallbacks.
 
-Point-mass layout, an untrained small transformer behind the traced path (``planner.compile=auto``),
-the registry's reward terms and box constraint, a 4-step DDPM scheduler (recording costs per step): the
-parts the Go2 planner uses.
+Point-mass layout, an untrained one-layer transformer behind the traced path (``planner.compile=auto``),
+the registry's reward terms and box constraint, a 3-step DDPM scheduler: the parts the Go2 planner uses,
+small, because recording costs time per operator.
 """
 
 from __future__ import annotations
@@ -42,10 +42,10 @@ def _box() -> object:
 def _sampler(record: bool, *, mode: str = "x0", scheduler: object | None = None, constraints: object | None = "box",
              reward: object | None = None, seed: int = 0) -> DiffusionSampler:
     torch.manual_seed(seed)
-    model = build_model("transformer", L, LAYOUT.dim, width=32, depth=2, heads=4).eval()
+    model = build_model("transformer", L, LAYOUT.dim, width=32, depth=1, heads=4).eval()
     wrapper = DenoiserWrapper(compiled_denoiser(model, "auto"), Normalizer(torch.zeros(LAYOUT.dim),
                                                                            torch.full((LAYOUT.dim,), 2.0)))
-    return DiffusionSampler(wrapper, scheduler or DDPMScheduler(4), reward or _reward(),
+    return DiffusionSampler(wrapper, scheduler or DDPMScheduler(3), reward or _reward(),
                             _box() if constraints == "box" else constraints, LAYOUT, DT, n_candidates=4,
                             guidance_mode=mode, trace_reward_gradient=True, record_plans=record)  # type: ignore[arg-type]
 
@@ -74,7 +74,7 @@ def test_recorded_plans_are_the_eager_plans_bit_for_bit(mode: str) -> None:
 
 
 def test_ddim_and_no_constraints_are_recorded_too() -> None:
-    for kwargs in ({"scheduler": DDIMScheduler(4, 3, eta=0.5)}, {"constraints": None}):
+    for kwargs in ({"scheduler": DDIMScheduler(3, 3, eta=0.5)}, {"constraints": None}):
         recorded = _sampler(True, **kwargs)  # type: ignore[arg-type]
         ours = _plans(recorded)
         assert recorded.recorder is not None and recorded.recorder.graphs == 2
@@ -192,6 +192,16 @@ def test_plans_of_more_than_max_rows_stay_eager(monkeypatch: pytest.MonkeyPatch)
     assert sampler.recorder is not None and sampler.recorder.graphs == 0 and sampler.recorder.failure is None
     one_env = sampler.plan(S0[:1], generator=torch.Generator().manual_seed(0))  # 4 rows: recorded when hot
     assert one_env.candidates.shape[0] == 1
+
+
+def test_a_model_in_training_mode_is_not_recorded() -> None:
+    sampler = _sampler(True)
+    sampler.wrapper.model.train()
+    _plans(sampler, RECORD_AFTER + 1)
+    assert sampler.recorder is not None and sampler.recorder.graphs == 0
+    sampler.wrapper.model.eval()
+    _plans(sampler, RECORD_AFTER)
+    assert sampler.recorder.graphs == 2
 
 
 def test_a_projection_with_no_recordable_form_keeps_the_plan_eager() -> None:
