@@ -238,14 +238,18 @@ def wait_for_episodes(path: Path, n: int, proc: subprocess.Popen, timeout: float
     raise AssertionError(f"no {n} episodes after {timeout} s")
 
 
-def check_readable(path: Path, gaps_allowed: bool = False) -> Dataset:
+def check_readable(path: Path, workers: int = 1) -> Dataset:
+    """The file reads back; its episodes are the specs in order, but for those still running at an interrupt.
+
+    An interrupt also writes the episodes that finished ahead of their turn. Each worker runs one spec
+    at a time, and the worker that finished the highest written spec is running a later one, so at
+    most ``workers - 1`` specs below the highest are missing (the ones the other workers were running).
+    """
     ds = Dataset(path)
     assert len(ds) >= 2
     assert ds.spec_indices == sorted(set(ds.spec_indices))
-    if gaps_allowed:  # an interrupt also writes episodes that finished ahead of their turn
-        assert set(range(len(ds) - 2)) <= set(ds.spec_indices)
-    else:
-        assert ds.spec_indices == list(range(len(ds)))
+    missing = set(range(max(ds.spec_indices) + 1)) - set(ds.spec_indices)
+    assert len(missing) <= workers - 1, f"specs {sorted(missing)} missing with {workers} worker(s)"
     for i in range(len(ds)):
         ep = ds.episode(i)
         assert ep["state"].shape == (51, 4) and ep["action"].shape == (50, 2)
@@ -272,12 +276,13 @@ def test_sigkill_leaves_a_readable_dataset_that_resumes(tmp_path: Path) -> None:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_interrupt_closes_the_file(tmp_path: Path, sig: int) -> None:
     path = tmp_path / "interrupted.h5"
-    proc = start_child(path, episodes=100000, workers=2 if sig == signal.SIGINT else 1)
+    workers = 2 if sig == signal.SIGINT else 1
+    proc = start_child(path, episodes=100000, workers=workers)
     wait_for_episodes(path, 2, proc)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode != 0 and "KeyboardInterrupt: collect interrupted" in err, err[-2000:]
-    check_readable(path, gaps_allowed=True)
+    check_readable(path, workers)
     import h5py
 
     with h5py.File(path, "r") as f:  # normal locking: the writer released the file
