@@ -419,7 +419,8 @@ def main(argv: list[str] | None = None) -> int:
               f"E={args.envs}, N={n}, H={setup.horizon}, {args.ticks} ticks, command change every "
               f"{args.switch_every} ticks, first {args.skip_plans} plans skipped")
         print(f"denoiser paths {', '.join(args.compile)}; GEMM rate {gemm:.1f} GFLOP/s (one {GEMM_N}^3 float32 "
-              f"matmul, median of 200, measured at start)")
+              f"matmul, median of 200, measured at start); whole plans "
+              f"{'recorded as graphs where they can be' if args.record_plans else 'op by op (--no-record-plans)'}")
         rows = []
         for c in args.configs:
             for mode in args.compile:  # each config under every path in turn, so the ratios come from one run
