@@ -8,11 +8,11 @@ records each kind of plan it makes -- cold, or warm-started with its prior tail 
 signature (batch, steps, dtype, device, reward weights, guidance settings): the whole Algorithm 1
 loop of ``DiffusionSampler._denoise`` (the model's forwards, the guidance gradients with their
 backward passes, the scheduler steps, the projection, the re-imposed initial state and the ranking's
-reward) is traced by ``make_fx`` on fake tensors and the traced graph by ``torch.jit.trace``, then
-replayed. The plan's random numbers are drawn before it, in the order the eager loop uses them, and
-are inputs of the graph, so a replayed plan is the eager plan bit for bit (the tests check plans and
-closed-loop runs). The graph holds the model's parameters, not copies: in-place updates (finetuning)
-reach it.
+reward) is recorded as the reward gradient is (:func:`dmpc.rewards.gradient.record_graph`: ``make_fx``
+on fake tensors, then ``torch.jit.trace``), with the same checks, then replayed. The plan's random
+numbers are drawn before it, in the order the eager loop uses them, and are inputs of the graph, so
+a replayed plan is the eager plan bit for bit (the tests check plans and closed-loop runs). The graph
+holds the model's parameters, not copies: in-place updates (finetuning) reach it.
 
 Why: a warm config-E plan on the Go2 is about 1,600 small operators, and on a CPU the interpreter and
 the dispatcher between them cost about a quarter of the plan (docs/runtime.md, "The recorded plan").
@@ -24,7 +24,7 @@ plan (0.3 GB at 64 rows, 0.6 GB at 128, 14 GB at 2,048), while the gain shrinks 
 what it is for.
 
 When: a signature is recorded at its :data:`RECORD_AFTER`-th plan (recording the Go2's warm plan takes
-about 1.5 s, the 10-step cold plan about 4 s, so a short run or a one-off plan stays eager);
+about 1.2 s, the 10-step cold plan about 3.6 s, so a short run or a one-off plan stays eager);
 ``DiffusionSampler.prepare_plans`` records ahead of a run (the realtime clock does, so that recording
 never costs a deadline).
 
@@ -48,9 +48,9 @@ from collections.abc import Callable, Hashable
 import torch
 
 from dmpc.errors import DmpcError
+from dmpc.rewards.gradient import CHECKED_CALLS, TOLERANCE, failure_reason, record_graph
 
-TOLERANCE = 1e-5  # relative to 1 + max |eager output|
-CHECKED_CALLS = 2
+__all__ = ["CHECKED_CALLS", "MAX_ROWS", "RECORD_AFTER", "TOLERANCE", "PlanRecorder"]
 RECORD_AFTER = 3  # plans of a signature run eagerly before it is recorded (1: record on first use)
 MAX_ROWS = 64  # plans of more rows (E x N) stay eager: recording keeps every intermediate tensor alive
 Outputs = tuple[torch.Tensor, ...]
@@ -90,27 +90,16 @@ class PlanRecorder:
         start = time.perf_counter()
         try:
             if graph is None:
-                graph = self._record(traced, inputs)
+                graph = record_graph(traced, inputs)
                 self._graphs[key], self._checks_left[key] = graph, CHECKED_CALLS
             self._check(graph, inputs, ref)
         except Exception as exc:  # noqa: BLE001 - any failure to record or to agree means eager, with a notice
-            lines = str(exc).strip().splitlines()
-            first = lines[0].replace(" File a bug report.", "") if lines else ""
-            self.fall_back(f"{type(exc).__name__}: {first}")
+            self.fall_back(failure_reason(exc))
             return ref
         finally:
             self.last_overhead_s = time.perf_counter() - start
         self._checks_left[key] -= 1
         return ref
-
-    @staticmethod
-    def _record(traced: Plan, inputs: tuple[torch.Tensor, ...]) -> Plan:
-        from torch.fx.experimental.proxy_tensor import make_fx
-
-        with warnings.catch_warnings():  # the tracers' shape warnings and torch.jit's deprecation notice
-            warnings.simplefilter("ignore")
-            graph_module = make_fx(traced, tracing_mode="fake", _allow_non_fake_inputs=True)(*inputs)
-            return torch.jit.trace(graph_module, inputs, check_trace=False)  # type: ignore[no-any-return]
 
     @staticmethod
     def _check(graph: Plan, inputs: tuple[torch.Tensor, ...], ref: Outputs) -> None:

@@ -70,7 +70,7 @@ from dmpc.errors import DmpcError, NonFiniteError
 from dmpc.layout import Layout, Trajectory
 from dmpc.recorded_plan import MAX_ROWS, RECORD_AFTER, PlanRecorder
 from dmpc.rewards.composite import RewardShapeError, gradient_problems
-from dmpc.rewards.gradient import CHECKED_CALLS, RewardGradient
+from dmpc.rewards.gradient import CHECKED_CALLS, RewardGradient  # also the recorded plan's checks
 
 
 class NonFinitePlanError(NonFiniteError):
@@ -446,7 +446,14 @@ class DiffusionSampler:
             inputs += [warm_start.to(dtype), torch.tensor(L if warm_rows is None else warm_rows, device=s0.device)]
         inputs += self._draws(s0.shape[0], tail, timesteps, generator, s0.device)
 
+        if self.recorder is None or not self._recordable(s0.shape[0]):
+            tau, out, ok_model, ok_grad = self._denoise(timesteps, warm, tail, tuple(inputs))
+            return self._rank(tau, out.total, self._term_tensors(out, tau.shape[0]), ok_model, ok_grad, timesteps,
+                              s0.shape[0])
+        key = self._record_key(s0.shape[0], warm, tail, timesteps, dtype, s0.device)
+
         def run(*args: torch.Tensor, recording: bool = False) -> tuple[torch.Tensor, ...]:
+            """The plan as a tuple of tensors (what a graph returns); the term names kept for the replays."""
             tau, out, ok_model, ok_grad = self._denoise(timesteps, warm, tail, args, recording=recording)
             terms = self._term_tensors(out, tau.shape[0])
             self._term_names[key] = list(terms)
@@ -456,14 +463,9 @@ class DiffusionSampler:
             with self._recording():
                 return run(*args, recording=True)
 
-        key = self._record_key(s0.shape[0], warm, tail, timesteps, dtype, s0.device)
-        overhead_ms = 0.0
-        if self.recorder is not None and self._recordable(s0.shape[0]):
-            outputs = self.recorder.run(key, traced, run, tuple(inputs), record_after=self._record_after)
-            overhead_ms = self.recorder.last_overhead_s * 1e3
-            if not bool(torch.stack(outputs[2:4]).all()):  # a failed replay: the eager plan raises its own error
-                outputs = run(*inputs)
-        else:
+        outputs = self.recorder.run(key, traced, run, tuple(inputs), record_after=self._record_after)
+        overhead_ms = self.recorder.last_overhead_s * 1e3
+        if not bool(torch.stack(outputs[2:4]).all()):  # a failed replay: the eager plan raises its own error
             outputs = run(*inputs)
         tau, total, ok_model, ok_grad, *values = outputs
         result = self._rank(tau, total, dict(zip(self._term_names[key], values, strict=True)), ok_model, ok_grad,

@@ -40,12 +40,29 @@ import torch
 from dmpc.errors import DmpcError
 from dmpc.layout import Layout, Trajectory
 
-TOLERANCE = 1e-5
-CHECKED_CALLS = 2
+TOLERANCE = 1e-5  # relative to 1 + max |reference|; also the recorded plan's (dmpc.recorded_plan)
+CHECKED_CALLS = 2  # calls per signature also run the reference path and compared; also the recorded plan's
 Parts = list[tuple[float, torch.Tensor]]
 Key = tuple[Any, ...]
 RewardFn = Callable[[Trajectory], Any]
 Entry = tuple[list[str | None], list[float], Callable[..., torch.Tensor]]  # part names, shares, graph
+
+
+def record_graph(fn: Callable[..., Any], inputs: tuple[torch.Tensor, ...]) -> Callable[..., Any]:
+    """``fn`` recorded on ``inputs``: ``make_fx`` on fake tensors (a Python branch on a tensor's value fails
+    here instead of being baked in), then ``torch.jit.trace`` of that graph, replayed without Python."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    with warnings.catch_warnings():  # the tracers' shape warnings and torch.jit's deprecation notice
+        warnings.simplefilter("ignore")
+        graph_module = make_fx(fn, tracing_mode="fake", _allow_non_fake_inputs=True)(*inputs)
+        return torch.jit.trace(graph_module, inputs, check_trace=False)  # type: ignore[no-any-return]
+
+
+def failure_reason(exc: BaseException) -> str:
+    """One line for a notice: the exception's type and first line (without torch.jit's bug-report plea)."""
+    lines = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {lines[0].replace(' File a bug report.', '') if lines else ''}"
 
 
 class RewardGradient:
@@ -118,16 +135,12 @@ class RewardGradient:
                 self._graphs[key], self._checks_left[key] = entry, CHECKED_CALLS
             self._check(entry, tau, ref)
         except Exception as exc:  # noqa: BLE001 - any failure to record or to agree means autograd, with a notice
-            lines = str(exc).strip().splitlines()
-            first = lines[0].replace(" File a bug report.", "") if lines else ""  # torch.jit's wording for its limits
-            self.fall_back(f"{type(exc).__name__}: {first}")
+            self.fall_back(failure_reason(exc))
             return ref
         self._checks_left[key] -= 1
         return ref
 
     def _record(self, reward: RewardFn, tau: torch.Tensor, per_term: bool) -> Entry:
-        from torch.fx.experimental.proxy_tensor import make_fx
-
         with torch.enable_grad():
             names, shares, values = self._values(reward, tau.detach().requires_grad_(True), per_term)
         keep = [i for i, v in enumerate(values) if v.requires_grad]
@@ -147,10 +160,7 @@ class RewardGradient:
         try:
             if check is not None:
                 reward.check_finite = False  # type: ignore[attr-defined]  # a host sync, not recordable
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                graph_module = make_fx(grads, tracing_mode="fake", _allow_non_fake_inputs=True)(tau.detach())
-                graph = torch.jit.trace(graph_module, (tau.detach(),), check_trace=False)
+            graph = record_graph(grads, (tau.detach(),))
         finally:
             if check is not None:
                 reward.check_finite = check  # type: ignore[attr-defined]
