@@ -171,16 +171,21 @@ def qp_solve(A: np.ndarray, b: np.ndarray, y: np.ndarray, settings: PolytopeSett
     return x.numpy(), ok.numpy(), qp
 
 
+COMPILED = [True, False]  # the CPU's compiled active-set method first, or the torch programme alone
+
+
+@pytest.mark.parametrize("compiled", COMPILED)
 @pytest.mark.parametrize(("m", "n", "seed"), [(30, 12, 0), (8, 3, 1), (40, 6, 2)])
-def test_polytope_qp_matches_cvxpy_on_random_polytopes(m: int, n: int, seed: int) -> None:
+def test_polytope_qp_matches_cvxpy_on_random_polytopes(m: int, n: int, seed: int, compiled: bool) -> None:
     rng = np.random.default_rng(seed)
     A, b = unit_rows(rng.normal(size=(m, n)), rng.uniform(0.2, 1.5, m))  # b > 0: the origin is inside
     outside = 2 * rng.normal(size=(48, n))
     inside = 0.01 * rng.normal(size=(8, n))
     on = reference(A, outside[:8], np.full(m, -np.inf), b)  # points on the boundary
     y = np.vstack([outside, inside, on])
-    x, ok, qp = qp_solve(A, b, y)
+    x, ok, qp = qp_solve(A, b, y, PolytopeSettings(compiled=compiled))
     assert ok.all() and qp.info.uncertified == 0
+    assert len(qp.info.certified) == 1 if compiled else qp.info.certified  # compiled: one pass certifies all
     assert qp.info.inside >= 8 and sum(qp.info.certified) == y.shape[0] - qp.info.inside
     ref = reference(A, y, np.full(m, -np.inf), b)
     assert np.abs(x - ref).max() <= 1e-5  # the reference's own accuracy (cvx_projection.ACCURACY)
@@ -190,7 +195,30 @@ def test_polytope_qp_matches_cvxpy_on_random_polytopes(m: int, n: int, seed: int
     assert np.array_equal(x[48:56], inside)  # inside: returned unchanged
 
 
-def test_polytope_qp_degenerate_active_sets() -> None:
+def test_compiled_polytope_equals_the_torch_programme() -> None:
+    """Random polytopes of every size up to 40 x 13, some with duplicated and opposite rows: the compiled
+    active-set method certifies every point and agrees with the torch programme within the certificate."""
+    rng = np.random.default_rng(12)
+    for trial in range(30):
+        m, n = int(rng.integers(1, 41)), int(rng.integers(1, 14))
+        A = rng.normal(size=(m, n))
+        if trial % 3 == 0 and m > 3:
+            A[1], A[2] = A[0], -A[0]
+        A, b = unit_rows(A, rng.uniform(0.2, 1.5, m))
+        y = 10 ** rng.uniform(-1, 1) * rng.normal(size=(32, n))
+        x, ok, qp = qp_solve(A, b, y)
+        assert ok.all() and len(qp.info.certified) == 1, trial  # certified by the compiled pass alone
+        ref, ok_ref, _ = qp_solve(A, b, y, PolytopeSettings(compiled=False))
+        tol = 1e-8 * (1 + np.abs(y).max())
+        assert np.abs(x[ok_ref] - ref[ok_ref]).max(initial=0.0) <= tol, trial
+        assert (x @ A.T - b).max() <= tol
+
+
+@pytest.mark.parametrize("compiled", COMPILED)
+def test_polytope_qp_degenerate_active_sets(compiled: bool) -> None:
+    def qp_solve(A: np.ndarray, b: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, PolytopeQP]:
+        return globals()["qp_solve"](A, b, y, PolytopeSettings(compiled=compiled))
+
     # three rows through the vertex (1, 1) in 2-D: more active rows than dimensions, multipliers not unique
     A, b = unit_rows(np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]), np.array([1.0, 1.0, 2.0]))
     y = np.array([[3.0, 3.0], [3.0, 1.5], [5.0, 1.0], [2.0, 2.0 + 1e-7], [0.5, 0.5]])
@@ -211,12 +239,16 @@ def test_polytope_qp_degenerate_active_sets() -> None:
     assert np.abs(x[:3] - [0, 0, 1]).max() <= 1e-10 and np.abs(x[3] - [2, 0, -1]).max() <= 1e-10
 
 
-def test_polytope_qp_reports_what_it_cannot_certify() -> None:
+@pytest.mark.parametrize("compiled", COMPILED)
+def test_polytope_qp_reports_what_it_cannot_certify(compiled: bool) -> None:
     rng = np.random.default_rng(4)
     A, b = unit_rows(rng.normal(size=(30, 12)), rng.uniform(0.5, 1.5, 30))
     y = 2 * rng.normal(size=(64, 12))
-    x, ok, qp = qp_solve(A, b, y, PolytopeSettings(schedule=(3,), rounds=1))  # three steps: a poor guess
-    assert 0 < qp.info.uncertified == int((~ok).sum()) and qp.info.certified == [int(ok.sum())]
+    # three interior-point steps: a poor guess; three active-set steps: too few for ~9 active rows
+    x, ok, qp = qp_solve(A, b, y, PolytopeSettings(schedule=(3,), rounds=1, compiled=compiled, max_steps=3))
+    assert 0 < qp.info.uncertified == int((~ok).sum())
+    assert sum(qp.info.certified) == int(ok.sum()) - qp.info.inside
+    assert len(qp.info.certified) == 2 if compiled else 1  # compiled, then the torch programme for the rest
     assert np.array_equal(x[~ok], y[~ok])  # uncertified: returned as they came
     assert np.abs(x[ok] - reference(A, y[ok], np.full(30, -np.inf), b)).max() <= 1e-5
 
@@ -226,7 +258,7 @@ def test_uncertified_polytope_instances_fall_back_to_the_admm() -> None:
     A, b = rng.normal(size=(30, 12)), rng.uniform(0.5, 1.5, 30)
     s = C.polytope(CTX, field="q", A=A.tolist(), b=b.tolist())
     proj = s.fast_projector()
-    proj.polytopes[0].settings = PolytopeSettings(schedule=(1,), rounds=1)
+    proj.polytopes[0].settings = PolytopeSettings(schedule=(1,), rounds=1, max_steps=2)
     y = 2 * torch.randn(4, 12, 15, dtype=F64, generator=torch.Generator().manual_seed(1))
     fast = s.project_fast(y)
     qp_info, admm_info = proj.polytopes[0].info, proj.engines[0].info

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import cvxpy as cp
 import numpy as np
@@ -16,6 +17,7 @@ import pytest
 import torch
 
 import dmpc.constraints as C
+from dmpc.constraints import chain_kernel, jit
 from dmpc.constraints.chain import ChainEngine, chain_domain, project_chain
 from dmpc.constraints.fast_projection import _ChainGroup, _ClampGroup
 from dmpc.layout import Field, Layout
@@ -29,10 +31,22 @@ pytestmark = [pytest.mark.filterwarnings("ignore:Solution may be inaccurate:User
 
 
 
+PATHS = ["compiled", "torch"]  # the CPU's compiled loops (chain_kernel) and the torch programme (every device)
+
+
 def solve(y: np.ndarray, lower: np.ndarray, upper: np.ndarray, low: np.ndarray | None = None,
-          high: np.ndarray | None = None) -> np.ndarray:
-    """The DP on (N, n) arrays (row r: chain r), through ChainEngine as the fast projector calls it (B = 1, C = N)."""
-    return ChainEngine(lower, upper, low, high).solve(torch.as_tensor(y)[None]).numpy()[0]
+          high: np.ndarray | None = None, path: str = "compiled") -> np.ndarray:
+    """The DP on (N, n) arrays (row r: chain r), through ChainEngine as the fast projector calls it (B = 1, C = N).
+
+    ``path="torch"`` runs the torch programme that other devices use, here on the CPU."""
+    engine = ChainEngine(lower, upper, low, high)
+    yt = torch.as_tensor(y)[None]
+    if path == "compiled":
+        kernel = jit.kernel("dmpc.constraints.chain_kernel", "project_chains")
+        assert kernel is not None, "numba is a dependency: the compiled path must load"
+        return engine._solve_compiled(yt, kernel).numpy()[0]
+    t = engine._tensors(yt.device)
+    return (project_chain(yt, *t) if engine.box else project_chain(yt, t[0], t[1])).numpy()[0]
 
 
 def brute_force(y: np.ndarray, lower: np.ndarray, upper: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
@@ -135,9 +149,10 @@ def check_feasible(x: np.ndarray, y: np.ndarray, lower: np.ndarray, upper: np.nd
 
 
 # -- exactness ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("kind", ["symmetric", "asymmetric", "increasing", "unbounded"])
 @pytest.mark.parametrize("box", [False, True])
-def test_chain_is_the_brute_force_projection(kind: str, box: bool) -> None:
+def test_chain_is_the_brute_force_projection(kind: str, box: bool, path: str) -> None:
     rng = np.random.default_rng(2 * ["symmetric", "asymmetric", "increasing", "unbounded"].index(kind) + box)
     for n in (2, 3, 4) if box else (2, 3, 4, 5):  # 3^(2n-1) active sets per point with bounds
         N = 8
@@ -151,14 +166,15 @@ def test_chain_is_the_brute_force_projection(kind: str, box: bool) -> None:
         y = 10 ** rng.uniform(-1, 1) * rng.normal(size=(lower.shape[0], n))
         if y.shape[0] == 0:
             continue
-        x = solve(y, lower, upper, low if box else None, high if box else None)
+        x = solve(y, lower, upper, low if box else None, high if box else None, path)
         ref = brute_force(y, lower, upper, low, high)
         assert np.abs(x - ref).max() <= EXACT * (1 + np.abs(y).max()), (n, kind)
         check_feasible(x, y, lower, upper, low, high)
 
 
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("box", [False, True])
-def test_long_chains_match_cvxpy(box: bool) -> None:
+def test_long_chains_match_cvxpy(box: bool, path: str) -> None:
     rng = np.random.default_rng(11 + box)
     for n, kind in [(12, "symmetric"), (12, "unbounded"), (24, "asymmetric"), (40, "symmetric")]:
         N = 16
@@ -169,7 +185,7 @@ def test_long_chains_match_cvxpy(box: bool) -> None:
             keep = feasible_rows(lower, upper, low, high)
             lower, upper, low, high = lower[keep], upper[keep], low[keep], high[keep]
         y = 3.0 * rng.normal(size=(lower.shape[0], n))
-        x = solve(y, lower, upper, low, high)
+        x = solve(y, lower, upper, low, high, path)
         ref = clarabel(y, lower, upper, low, high)
         assert np.abs(x - ref).max() <= CVX * (1 + np.abs(y).max()), (n, kind)
         check_feasible(x, y, lower, upper, low, high)
@@ -177,13 +193,14 @@ def test_long_chains_match_cvxpy(box: bool) -> None:
         assert ((x - y) ** 2).sum() <= ((ref - y) ** 2).sum() * (1 + 1e-9) + 1e-12
 
 
-def test_rate_limit_kkt_certificate() -> None:
+@pytest.mark.parametrize("path", PATHS)
+def test_rate_limit_kkt_certificate(path: str) -> None:
     """Pure rate limits: the multiplier of step t is the running sum of x - y (KKT), so optimality is checkable."""
     rng = np.random.default_rng(5)
     for scale in (0.1, 1.0, 10.0, 1000.0):
         y = scale * rng.normal(size=(64, 12))
         delta = rng.uniform(0.01, 0.4, size=(64, 11))
-        x = solve(y, -delta, delta)
+        x = solve(y, -delta, delta, path=path)
         tol = 1e-11 * (1 + np.abs(y).max())
         lam = np.cumsum(x - y, axis=1)  # lam[:, t-1] multiplies x_t - x_{t-1} <= / >= its bound
         assert np.abs(lam[:, -1]).max() <= tol  # stationarity at the last entry
@@ -214,9 +231,15 @@ def test_points_on_the_boundary_are_fixed_points_of_the_programme() -> None:
             big = torch.full_like(x_t, 1e6)
             assert float((_dp_box(x_t, lo_t, up_t, -big, big, torch.ones(64, 1, dtype=F64)) - x_t).abs().max()) <= tol
             assert float((_dp_steps(x_t + 1e-9, lo_t, up_t) - (x_t + 1e-9)).abs().max()) <= tol  # shift-invariant
+            for r in range(0, 64, 16):  # the compiled programme, past its feasibility shortcut
+                out, work = np.empty(n), np.empty((6, 2 + 4 * n))
+                for box, lo_e, hi_e in ((False, 0.0, 0.0), (True, -1e6, 1e6)):
+                    chain_kernel._dp(x[r], lower[r], upper[r], np.full(n, lo_e), np.full(n, hi_e), 1.0, box, out, work)
+                    assert np.abs(out - x[r]).max() <= tol, (kind, n, box)
 
 
-def test_exact_ties_on_integer_data() -> None:
+@pytest.mark.parametrize("path", PATHS)
+def test_exact_ties_on_integer_data(path: str) -> None:
     """Integers and half-integers make zeros land exactly on breakpoints and breakpoints coincide."""
     from dmpc.constraints.chain import _dp_box, _dp_steps
 
@@ -225,7 +248,7 @@ def test_exact_ties_on_integer_data() -> None:
         y = rng.integers(-4, 5, size=(40, n)).astype(float)
         w = rng.integers(0, 3, size=(40, n - 1)) / 2.0
         inf = np.full((40, n), np.inf)
-        x = solve(y, -w, w)
+        x = solve(y, -w, w, path=path)
         assert np.abs(x - brute_force(y, -w, w, -inf, inf)).max() <= EXACT * (1 + np.abs(y).max())
     # longer chains: the rate-only programme against the one with (inactive) bounds, a separate code path
     for n in (12, 24):
@@ -238,7 +261,11 @@ def test_exact_ties_on_integer_data() -> None:
 
 
 # -- edge cases -----------------------------------------------------------------------------------
-def test_edge_cases() -> None:
+@pytest.mark.parametrize("path", PATHS)
+def test_edge_cases(path: str) -> None:
+    def solve(*args: np.ndarray) -> np.ndarray:
+        return globals()["solve"](*args, path=path)
+
     y = np.array([[0.0, 5.0, -5.0, 1.0]])
     z = np.zeros((1, 3))
     assert np.allclose(solve(y, z, z), np.full((1, 4), y.mean()), atol=1e-12)  # zero rate: all equal, at the mean
@@ -308,3 +335,41 @@ def test_a_hot_signature_replays_a_trace_equal_to_eager_bit_for_bit(monkeypatch:
         assert torch.equal(project_chain(y, -d, d, dlo, dhi, scale), boxed)
     names = {key[0] for key in replay._traces if key[1][0] == (7, 5, 9)}
     assert names == {"_dp_steps", "_dp_box"}
+
+
+def test_the_compiled_loops_equal_the_torch_programme() -> None:
+    """Random chains of every kind (infinite, one-sided, pinned bounds; with and without a box; several
+    batch and chain shapes): the CPU's compiled loops and the torch programme agree to round-off."""
+    rng = np.random.default_rng(17)
+    for trial in range(120):
+        C_, n, B = int(rng.integers(1, 5)), int(rng.integers(1, 14)), int(rng.integers(1, 4))
+        kind = ["symmetric", "asymmetric", "increasing", "unbounded"][trial % 4]
+        lower, upper = random_chain(rng, C_, max(n, 2), kind)
+        lower, upper = lower[:, :n - 1], upper[:, :n - 1]
+        low = high = None
+        if trial % 2:
+            low, high = random_box(rng, C_, n)
+            if not feasible_rows(lower, upper, low, high).all():
+                continue
+        engine = ChainEngine(lower, upper, low, high)
+        y = torch.as_tensor(10 ** rng.uniform(-1, 1) * rng.normal(size=(B, C_, n)))
+        kernel = jit.kernel("dmpc.constraints.chain_kernel", "project_chains")
+        assert kernel is not None
+        fast = engine._solve_compiled(y, kernel)
+        t = engine._tensors(y.device)
+        ref = project_chain(y, *t) if engine.box else project_chain(y, t[0], t[1])
+        assert float((fast - ref).abs().max()) <= EXACT * (1 + float(y.abs().max())), trial
+        assert engine.solve(y).equal(fast)  # the CPU path is the compiled one
+
+
+def test_compiled_kernels_cache_outside_the_package(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """numba's cache goes to $NUMBA_CACHE_DIR, else $XDG_CACHE_HOME/dmpc/numba: never beside the sources."""
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert jit.cache_dir() == tmp_path / "dmpc" / "numba"
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "elsewhere"))
+    assert jit.cache_dir() == tmp_path / "elsewhere"
+    import numba
+
+    assert Path(numba.config.CACHE_DIR).resolve() != Path(chain_kernel.__file__).parent.resolve()
+    assert not list(Path(chain_kernel.__file__).parent.glob("__pycache__/*.nbi"))

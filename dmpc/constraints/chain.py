@@ -29,19 +29,24 @@ Every step is a fixed handful of batched tensor operations over all sequences at
 the batch); the sequential recursion over the n steps is the algorithm. It costs O(n^2) per sequence
 (the breakpoint list grows by 2 or 4 per step), works on any device and computes in float64.
 
-Speed. The programme has no branch on values, so each of its two variants is replayed as a
-``torch.jit.trace`` (the same operators, without Python between them: the same output bit for bit)
+Speed. On the CPU, :class:`ChainEngine` runs the same programme chain by chain as loops compiled by
+numba (:mod:`dmpc.constraints.chain_kernel`): a rate limit at B = 16 on the Go2 action (192 chains
+of 12) takes ~0.15 ms there against ~0.65 ms for the batched operators below, whose cost is their
+count (~200) times the per-operator overhead. On other devices (and without numba) the batched
+programme runs; it has no branch on values, so each of its two variants is replayed as a
+``torch.jit.trace`` (the same operators without Python between them: the same output bit for bit)
 once an argument signature (shapes, dtype, device) is hot, as the sampler's every-step projection
-makes it (:mod:`dmpc.constraints.replay`); one-off shapes stay eager. Rate limit at B = 16 on the Go2 action
-(192 chains of 12): 1.27 -> 0.93 ms per call on one CPU thread (``python benchmarks/bench_projection.py
---batch 16``).
+makes it (:mod:`dmpc.constraints.replay`); one-off shapes stay eager.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
+from dmpc.constraints import jit
 from dmpc.constraints.replay import replay
 
 
@@ -245,6 +250,7 @@ class ChainEngine:
         self.n = self.lower.shape[-1] + 1
         self.box = low is not None and bool(np.isfinite(low).any() or np.isfinite(high).any())
         self._dev: dict[str, tuple[torch.Tensor, ...]] = {}
+        self._args: tuple[np.ndarray, ...] | None = None  # the compiled kernel's per-chain arrays
         if self.box:
             assert low is not None and high is not None
             self.low = np.asarray(low, dtype=np.float64)
@@ -267,6 +273,20 @@ class ChainEngine:
         return self._dev[key]
 
     def solve(self, y: torch.Tensor) -> torch.Tensor:
-        """(B, C, n) float64 -> (B, C, n): each chain's exact projection."""
+        """(B, C, n) float64 -> (B, C, n): each chain's exact projection (compiled loops on the CPU, else torch)."""
+        if y.device.type == "cpu" and (kernel := jit.kernel("dmpc.constraints.chain_kernel", "project_chains")):
+            return self._solve_compiled(y, kernel)
         t = self._tensors(y.device)
         return project_chain(y, *t) if self.box else project_chain(y, t[0], t[1])
+
+    def _solve_compiled(self, y: torch.Tensor, kernel: Callable[..., None]) -> torch.Tensor:
+        if self._args is None:
+            C, n = self.lower.shape[0], self.n
+            box = (self.dlo, self.dhi, self.scale[:, 0]) if self.box else (np.zeros((C, n)),) * 2 + (np.zeros(C),)
+            self._args = tuple(np.ascontiguousarray(np.broadcast_to(a, (C,) + a.shape[1:]))
+                               for a in (self.lower, self.upper, *box))
+        yn = np.ascontiguousarray(y.detach().numpy(), dtype=np.float64)
+        out = np.empty_like(yn)
+        lower, upper, dlo, dhi, scale = self._args
+        kernel(yn, lower, upper, dlo, dhi, scale, self.box, out)
+        return torch.from_numpy(out)

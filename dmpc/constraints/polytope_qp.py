@@ -3,7 +3,13 @@
 For N points ``y`` (N, n) and bounds ``b`` (N, m) of one matrix A (m, n; rows of unit norm, as the fast
 projector normalizes them) :class:`PolytopeQP` returns the Euclidean projection of every point onto
 ``{x : A x <= b}`` and says which instances it certified exact; the caller solves the others another way
-(:class:`~dmpc.constraints.fast_projection.FastProjector` sends them to the batched ADMM). In float64:
+(:class:`~dmpc.constraints.fast_projection.FastProjector` sends them to the batched ADMM).
+
+On the CPU a dual active-set method compiled by numba runs first (:mod:`dmpc.constraints.polytope_kernel`,
+certified by the same KKT test; ~0.5 ms for the 192 points below, against ~3.7 ms for the batched
+programme) and the batched programme takes only what it did not certify (in the tests and benchmarks:
+nothing). On other devices, or with ``PolytopeSettings(compiled=False)``, the batched programme runs
+alone. It works in float64:
 
 1. Points already inside (``A y <= b + tol``) are returned unchanged.
 2. The guess: ``dual_iters`` (30) accelerated projected-gradient steps on the dual
@@ -42,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from dmpc.constraints import jit
 from dmpc.constraints.matrix_solver import MatrixSolver
 from dmpc.constraints.replay import replay
 
@@ -60,6 +67,8 @@ class PolytopeSettings:
     threshold: float = 10.0  # a row is guessed active when lam > threshold * s
     tol: float = 1e-9  # KKT tolerance, relative to 1 + max |y| (as AdmmSettings.polish_tol)
     ridge: float = 1e-12  # added to the diagonal of G_WW (unit rows: G has a unit diagonal)
+    compiled: bool = True  # on the CPU, the compiled active-set method first (polytope_kernel)
+    max_steps: int = 0  # its step budget per point (0: 4 m + 10)
 
 
 @dataclass
@@ -92,6 +101,7 @@ class PolytopeQP(MatrixSolver[_Const]):
         self.settings = settings or PolytopeSettings()
         self.info = PolytopeInfo()
         self._consts: dict[str, _Const] = {}
+        self._gram: np.ndarray | None = None  # A A^T for the compiled path
 
     def _build_const(self, device: torch.device) -> _Const:
         A = torch.as_tensor(self.A, dtype=F64, device=device)
@@ -105,7 +115,41 @@ class PolytopeQP(MatrixSolver[_Const]):
     def solve(self, y: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, n) float64 points and (N, m) bounds -> (projections (N, n), certified (N,) bool).
 
-        Uncertified instances come back as ``y``."""
+        On the CPU the compiled active-set method (:mod:`dmpc.constraints.polytope_kernel`) runs first
+        and the torch programme takes the instances it did not certify; elsewhere the torch programme
+        runs alone. Uncertified instances come back as ``y``."""
+        if (self.settings.compiled and y.device.type == "cpu"
+                and (kernel := jit.kernel("dmpc.constraints.polytope_kernel", "project_polytope"))):
+            return self._solve_compiled(y, b, kernel)
+        return self._solve_torch(y, b)
+
+    def _solve_compiled(self, y: torch.Tensor, b: torch.Tensor,
+                        kernel: Callable[..., None]) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._gram is None:
+            self._gram = np.ascontiguousarray(self.A @ self.A.T)
+        yn = np.ascontiguousarray(y.detach().numpy(), dtype=np.float64)
+        bn = np.ascontiguousarray(b.detach().numpy(), dtype=np.float64)
+        tol = self.settings.tol * (1.0 + np.abs(yn).max(-1, initial=0.0))
+        x = np.empty_like(yn)
+        ok = np.empty(yn.shape[0], dtype=np.bool_)
+        r0 = yn @ self.A.T - bn  # A y - b: one GEMM for the batch
+        kernel(yn, r0, self.A, self._gram, tol, self.settings.max_steps or 4 * self.m + 10, x, ok)
+        ok &= (x @ self.A.T - bn).max(-1, initial=-np.inf) <= tol  # the certificate's primal half
+        x[~ok] = yn[~ok]
+        out, okt = torch.from_numpy(x), torch.from_numpy(ok)
+        inside = int((r0.max(-1, initial=-np.inf) <= tol).sum())
+        info = PolytopeInfo(inside=inside, certified=[int(ok.sum()) - inside])
+        if not ok.all():
+            bad = torch.from_numpy(np.flatnonzero(~ok))
+            xb, okb = self._solve_torch(y[bad], b[bad])
+            out[bad], okt[bad] = xb, okb
+            info.certified += self.info.certified
+            info.uncertified = self.info.uncertified
+        self.info = info
+        return out, okt
+
+    def _solve_torch(self, y: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The batched torch programme (steps 1-4 of the module docstring), on any device."""
         s_ = self.settings
         C = self._const(y.device)
         info = PolytopeInfo()

@@ -1,0 +1,47 @@
+"""Compiled CPU kernels (numba): the decorator the kernel modules use, and the lazy loader the solvers call.
+
+A kernel module (:mod:`dmpc.constraints.chain_kernel`, :mod:`dmpc.constraints.polytope_kernel`)
+is plain Python loops decorated with :func:`njit`; a solver asks :func:`kernel` for its function on
+its first CPU call, so numba (~0.3 s to import) is loaded only by processes that project onto such
+a set. Compiled code is cached under ``$NUMBA_CACHE_DIR`` (default ``$XDG_CACHE_HOME/dmpc/numba``,
+i.e. ``~/.cache/dmpc/numba``), never beside the sources: a fresh process loads a kernel in
+milliseconds instead of compiling it again (~1-3 s). Without numba (a broken install) :func:`kernel`
+says so once and returns None, and the solvers run their torch programmes, as they do on other devices.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are cached: ``$NUMBA_CACHE_DIR``, else ``$XDG_CACHE_HOME/dmpc/numba``."""
+    if env := os.environ.get("NUMBA_CACHE_DIR"):
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dmpc" / "numba"
+
+
+def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``numba.njit(cache=True, nogil=True, error_model="numpy")(fn)``: compiled on its first call, cached
+    outside the package; a division by zero gives inf or NaN (as in torch) instead of raising."""
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_dir()))
+    import numba
+
+    numba.config.CACHE_DIR = str(cache_dir())  # also when numba was imported before us
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+
+
+@functools.cache
+def kernel(module: str, name: str) -> Callable[..., Any] | None:
+    """The compiled function ``name`` of kernel module ``module``, or None (said once) where numba is missing."""
+    try:
+        return getattr(importlib.import_module(module), name)
+    except ImportError as e:  # numba is a dependency; a broken install still projects, on the torch path
+        print(f"dmpc: compiled projections unavailable ({e}); using the torch programmes", file=sys.stderr)
+        return None
