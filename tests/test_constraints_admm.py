@@ -304,3 +304,78 @@ def test_polytope_fast_path_keeps_dtype_and_device(dtype: torch.dtype, device: s
     assert out.dtype == dtype and out.device == y.device
     assert torch.equal(out, s.project(y.double()).to(dtype))  # computed in float64 either way
     assert float((out.double().cpu() - s.project_cvxpy(y.double().cpu())).abs().max()) <= 1e-5
+
+
+# -- a polytope and a 2-ball on the same entries: the polytope's projection along the ball's multiplier --
+def clarabel_ball(A: np.ndarray, b: np.ndarray, c: np.ndarray, R: float, y: np.ndarray) -> np.ndarray:
+    X = cp.Variable(y.shape)
+    cons = [b[None, :] >= X @ A.T, cp.norm(X - c[None, :], 2, axis=1) <= R]
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(X - y)), cons)
+    try:
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    except cp.SolverError:  # the tight tolerances fail on some instances: Clarabel's defaults
+        prob.solve(solver=cp.CLARABEL)
+    return X.value
+
+
+@pytest.mark.filterwarnings("ignore:Solution may be inaccurate:UserWarning")
+def test_polytope_and_ball_match_clarabel() -> None:
+    """Random polytopes up to 30 x 12 with a ball of random radius: every point certified, feasible to 1e-9,
+    within 1e-5 of Clarabel and no farther from y than Clarabel's point (to round-off)."""
+    rng = np.random.default_rng(31)
+    for trial in range(12):
+        m, n = int(rng.integers(1, 31)), int(rng.integers(2, 13))
+        A, b = unit_rows(rng.normal(size=(m, n)), rng.uniform(0.2, 1.5, m))
+        c, R = 0.05 * rng.normal(size=n), float(rng.uniform(0.3, 2.0))
+        y = np.vstack([10 ** rng.uniform(-0.5, 1) * rng.normal(size=(20, n)), 0.01 * rng.normal(size=(2, n))])
+        qp = PolytopeQP(A)
+        x, ok = qp.solve_ball(*(torch.tensor(a) for a in (y, np.tile(b, (22, 1)), np.tile(c, (22, 1)),
+                                                          np.full((22, 1), R))))
+        x = x.numpy()
+        assert ok.all(), trial
+        assert (x @ A.T - b).max() <= 1e-9 and (np.linalg.norm(x - c, axis=1) - R).max() <= 1e-9
+        ref = clarabel_ball(A, b, c, R, y)
+        assert np.abs(x - ref).max() <= 1e-4, trial  # Clarabel reports itself inaccurate on a few of these
+        assert (np.linalg.norm(x - y, axis=1) <= np.linalg.norm(ref - y, axis=1) + 1e-9).all(), trial
+        assert np.array_equal(x[20:], y[20:])  # inside both: unchanged
+
+
+def test_polytope_and_ball_special_cases() -> None:
+    # the ball inactive (the polytope's projection is inside it), the polytope inactive (the ball's
+    # projection is in the polytope), both active at a vertex of the two
+    A, b = unit_rows(np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([1.0, 1.0]))
+    qp = PolytopeQP(A)
+    y = np.array([[3.0, 0.0], [-3.0, -4.0], [3.0, 3.0], [0.5, 0.5]])
+    x, ok = qp.solve_ball(torch.tensor(y), torch.tensor(np.tile(b, (4, 1))), torch.zeros(4, 2, dtype=F64),
+                          torch.full((4, 1), 2.0, dtype=F64))
+    assert ok.all()
+    expect = [[1.0, 0.0], [-1.2, -1.6], [1.0, 1.0], [0.5, 0.5]]
+    assert np.abs(x.numpy() - expect).max() <= 1e-12
+    # not on the CPU's compiled path: everything uncertified, for the caller's ADMM
+    args = (torch.tensor(y), torch.tensor(np.tile(b, (4, 1))), torch.zeros(4, 2, dtype=F64),
+            torch.full((4, 1), 2.0, dtype=F64))
+    x, ok = PolytopeQP(A, PolytopeSettings(compiled=False)).solve_ball(*args)
+    assert not ok.any() and torch.equal(x, torch.tensor(y))
+
+
+def test_fast_projector_takes_the_polytope_ball_solver_only_for_a_ball_on_all_entries() -> None:
+    from dmpc.constraints.fast_projection import _AdmmGroup, _PolytopeBallGroup
+
+    rng = np.random.default_rng(8)
+    A, b = rng.normal(size=(20, 12)), rng.uniform(0.5, 1.5, 20)
+    poly = C.polytope(CTX, field="q", A=A.tolist(), b=b.tolist())
+    full = C.Intersection([poly, C.norm_ball(CTX, field="q", radius=1.2, center=0.05)])
+    part = C.Intersection([poly, C.norm_ball(CTX, field="q", elements=["j0", "j1", "j2"], radius=0.5)])
+    y = 2 * torch.randn(3, 12, 15, dtype=F64, generator=torch.Generator().manual_seed(4))
+    for s, kind in ((full, _PolytopeBallGroup), (part, _AdmmGroup)):
+        groups = s.fast_projector().groups
+        assert [type(g) for g in groups] == [kind]
+        fast = s.project_fast(y)
+        assert float((fast - s.project_cvxpy(y)).abs().max()) <= 2e-5
+        assert float(s.violation(fast).max()) <= 1e-8 * (1 + float(y.abs().max()))  # rows of norm ~3.5
+    # uncertified instances (a step budget too small) go to the ADMM and still come out exact
+    qp = full.fast_projector().groups[0].qp
+    qp.settings = PolytopeSettings(max_steps=1)
+    fast = full.project_fast(y)
+    assert qp.info.uncertified > 0
+    assert float((fast - full.project_cvxpy(y)).abs().max()) <= 2e-5

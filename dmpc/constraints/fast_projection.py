@@ -185,6 +185,47 @@ class _PolytopeGroup(_AdmmGroup):
         return x.reshape(B, C, n)
 
 
+@dataclass
+class _PolytopeBallGroup(_PolytopeGroup):
+    """Inequality rows and one 2-norm ball on all of a component's entries: :meth:`PolytopeQP.solve_ball`
+    (``||x - ball_center|| <= ball_radius`` in entry order), the ADMM for what it does not certify."""
+
+    ball_center: np.ndarray | None = None  # (C, n)
+    ball_radius: np.ndarray | None = None  # (C, 1)
+
+    def solve(self, y: torch.Tensor) -> torch.Tensor:
+        assert self.qp is not None and self.engine is not None
+        B, C, n = y.shape
+        yf = y.reshape(B * C, n)
+        x, ok = self.qp.solve_ball(yf, *(self.per_instance(k, B, y.device)  # type: ignore[misc]
+                                         for k in ("bound", "ball_center", "ball_radius")))
+        if not bool(ok.all()):
+            bad = torch.nonzero(~ok).squeeze(-1)
+            args = (self.per_instance(k, B, y.device)[bad] for k in ("lo", "hi", "center", "radius"))  # type: ignore[index]
+            x[bad] = self.engine.solve(yf[bad], *args)
+        return x.reshape(B, C, n)
+
+
+def _polytope_ball(local: np.ndarray, eq: np.ndarray, balls: Sequence[BallRows], lo: np.ndarray, hi: np.ndarray,
+                   ctr: np.ndarray, rad: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    """(one-sided rows A1 (m1, n), their bounds (C, m1), ball center (C, n) in entry order, radius (C, 1))
+    when the component is inequality rows plus one 2-norm ball that selects each of its entries once; else None."""
+    n = local.shape[1]
+    if len(balls) != 1 or balls[0].p != 2 or balls[0].rows.shape != (1, n) or n > POLYTOPE_MAX_ENTRIES:
+        return None
+    brows = balls[0].rows[0]
+    sel = local[brows]
+    cols = np.argmax(np.abs(sel), axis=1)
+    if not (np.array_equal(sel, np.eye(n)[cols]) and np.unique(cols).size == n):
+        return None
+    rest = np.setdiff1d(np.arange(local.shape[0]), brows)
+    if rest.size == 0 or eq[rest].any() or (rows := _one_sided(local[rest], lo[:, rest], hi[:, rest])) is None:
+        return None
+    center = np.empty((ctr.shape[0], n))
+    center[:, cols] = ctr[:, brows]
+    return rows[0], rows[1], center, rad[:, brows[:1]]
+
+
 POLYTOPE_MAX_ENTRIES = 32  # larger components (rows coupling many steps) stay on the ADMM
 
 
@@ -313,6 +354,10 @@ class FastProjector:
     def _group(self, local: np.ndarray, eq: np.ndarray, balls: tuple, entries: np.ndarray, lo_g: np.ndarray,
                hi_g: np.ndarray, ctr_g: np.ndarray, rad_g: np.ndarray) -> _Group:
         """The solver for a family of components that share the local row matrix ``local``."""
+        if balls and self.structured and (pb := _polytope_ball(local, eq, balls, lo_g, hi_g, ctr_g, rad_g)):
+            return _PolytopeBallGroup(entries, lo_g, hi_g, BatchedADMM(local, eq, balls, self.settings),
+                                      center=ctr_g, radius=rad_g, qp=PolytopeQP(pb[0]), bound=pb[1],
+                                      ball_center=pb[2], ball_radius=pb[3])
         if balls or not self.structured:
             return _AdmmGroup(entries, lo_g, hi_g, BatchedADMM(local, eq, balls, self.settings),
                               center=ctr_g if balls else None, radius=rad_g if balls else None)

@@ -46,10 +46,12 @@ def project_polytope(y, r0, A, G, tol, max_iter, x_out, ok_out):
     L = np.empty((n + 1, n + 1))  # Cholesky factor of G_WW
     r = np.empty(n + 1)
     w = np.empty(n + 1)
+    act = np.zeros(m, np.bool_)  # membership of W
     for i in range(N):
         s[:] = r0[i]
         lam[:] = 0.0
-        q, ok = _active_set(s, lam, W, GW, L, r, w, G, tol[i], max_iter)
+        act[:] = False
+        q, ok = _active_set(s, lam, W, act, 0, GW, L, r, w, G, tol[i], max_iter)
         x_out[i, :] = y[i]
         if ok:
             ok = _polish(r0[i], A, W, q, L, r, tol[i], x_out[i])
@@ -59,16 +61,138 @@ def project_polytope(y, r0, A, G, tol, max_iter, x_out, ok_out):
 
 
 @njit
-def _active_set(s, lam, W, GW, L, r, w, G, tol, max_iter):
-    """Steps 2-4 for one point, updating s (= A x - b) and lam in place; returns (q, converged)."""
+def project_polytope_ball(y, r0, A, G, center, radius, tol, max_iter, x_out, ok_out):
+    """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i, ||x - c_i|| <= R_i}`` into ``x_out``,
+    given ``r0 = A y - b`` (N, m), ``center`` (N, n) and ``radius`` (N,); ``ok_out`` as :func:`project_polytope`
+    (the caller checks ``A x <= b + tol`` and ``||x - c|| <= R + tol``).
+
+    With the ball's multiplier mu the projection is the polytope's projection of ``z = c + theta (y - c)``,
+    ``theta = 1 / (1 + mu)`` in (0, 1], and ``||x(theta) - c||`` grows with theta: theta = 1 when the
+    polytope's projection of y is in the ball, else the theta where it meets the sphere. On one set of
+    active rows W, x(theta) is affine in theta, so each step solves ``||x(theta) - c|| = R`` exactly on the
+    current W (a quadratic), inside a bracket that bisection keeps when the step leaves it, and projects
+    the new z warm-started from W; it starts where the ball alone would put y and stops when
+    ``| ||x - c|| - R | <= tol`` (or theta = 1 lands inside the ball).
+    """
+    N, n = y.shape
+    m = A.shape[0]
+    s = np.empty(m)
+    lam = np.empty(m)
+    W = np.empty(n + 1, np.int64)
+    GW = np.empty((n + 1, m))
+    L = np.empty((n + 1, n + 1))
+    r = np.empty(n + 1)
+    w = np.empty(n + 1)
+    act = np.zeros(m, np.bool_)
+    Ad = np.empty(m)  # A (y - c)
+    rz = np.empty(m)  # A z - b
+    d = np.empty(n)
+    e = np.empty(n)
+    v = np.empty(n)
+    for i in range(N):
+        c, R, ti = center[i], radius[i], tol[i]
+        x = x_out[i]
+        for j in range(n):
+            d[j] = y[i, j] - c[j]
+        for k in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += A[k, j] * d[j]
+            Ad[k] = acc
+        # start where the ball alone would project y: z = c + R (y - c) / ||y - c|| (theta = 1 inside it)
+        dn = 0.0
+        for j in range(n):
+            dn += d[j] * d[j]
+        dn = np.sqrt(dn)
+        theta, lo, hi = (R / dn if dn > R else 1.0), 0.0, 1.0
+        for k in range(m):
+            rz[k] = r0[i, k] - (1.0 - theta) * Ad[k]  # A z - b for z = c + theta d = y - (1 - theta) d
+        s[:] = rz
+        lam[:] = 0.0
+        act[:] = False
+        q, ok = _active_set(s, lam, W, act, 0, GW, L, r, w, G, ti, max_iter)
+        for _ in range(64):
+            if not ok:
+                break
+            for j in range(n):
+                x[j] = y[i, j] if theta == 1.0 else c[j] + theta * d[j]  # z (y itself, bit for bit, at 1)
+            ok = _polish(rz, A, W, q, L, r, ti, x)
+            if not ok:
+                break
+            phi = 0.0
+            for j in range(n):
+                phi += (x[j] - c[j]) ** 2
+            phi = np.sqrt(phi)
+            if phi <= R + ti and (theta == 1.0 or phi >= R - ti):
+                break  # in the ball at theta = 1, or on the sphere
+            if phi > R:
+                hi = theta
+            else:
+                lo = theta  # (below the sphere at theta = 1: in the ball, done above)
+            # the exact theta on W: x(theta) - c = e + theta v, e = -A_W^T G_WW^-1 (A c - b)_W,
+            # v = d - A_W^T G_WW^-1 (A d)_W
+            _affine_piece(rz, Ad, theta, A, W, q, L, r, d, e, v)
+            a2, b2, c2 = 0.0, 0.0, -R * R
+            for j in range(n):
+                a2 += v[j] * v[j]
+                b2 += 2.0 * e[j] * v[j]
+                c2 += e[j] * e[j]
+            nxt = 0.5 * (lo + hi)
+            disc = b2 * b2 - 4.0 * a2 * c2
+            if a2 > 1e-300 and disc >= 0.0:
+                root = (-b2 + np.sqrt(disc)) / (2.0 * a2)
+                if lo < root < hi:
+                    nxt = root
+                elif root >= hi == 1.0:
+                    nxt = 1.0  # the sphere lies beyond theta = 1 on this piece: try y itself
+            elif a2 <= 1e-300 and hi == 1.0:
+                nxt = 1.0  # x does not move with theta on this piece
+            if not hi - lo > 1e-15 * hi:
+                ok = False
+                break
+            theta = nxt
+            for k in range(m):
+                rz[k] = r0[i, k] - (1.0 - theta) * Ad[k]  # A z - b for z = c + theta d = y - (1 - theta) d
+            q = _warm(rz, W, act, q, GW, L, lam, s, r)
+            q, ok = _active_set(s, lam, W, act, q, GW, L, r, w, G, ti, max_iter)
+        else:
+            ok = False
+        if not ok:
+            x[:] = y[i]
+        ok_out[i] = ok
+
+
+@njit
+def _affine_piece(rz, Ad, theta, A, W, q, L, r, d, e, v):
+    """e and v of x(theta') - c = e + theta' v on the active rows W (see project_polytope_ball)."""
+    n = d.shape[0]
+    e[:] = 0.0
+    v[:] = d
+    for j in range(q):  # (A c - b)_W = (A z - b)_W - theta (A d)_W
+        r[j] = rz[W[j]] - theta * Ad[W[j]]
+    _chol_solve(L, q, r)
+    for j in range(q):
+        for k in range(n):
+            e[k] -= r[j] * A[W[j], k]
+    for j in range(q):
+        r[j] = Ad[W[j]]
+    _chol_solve(L, q, r)
+    for j in range(q):
+        for k in range(n):
+            v[k] -= r[j] * A[W[j], k]
+
+
+@njit
+def _active_set(s, lam, W, act, q, GW, L, r, w, G, tol, max_iter):
+    """Steps 2-4 for one point from q active rows W (their factor in L, multipliers >= 0 in lam), updating
+    s (= A x - b), lam, W and act (W's membership) in place; returns (q, converged)."""
     m = s.shape[0]
     nmax = W.shape[0] - 1
-    q = 0
     for _ in range(max_iter):
         # 2. the most violated row
         p, worst = -1, tol
         for k in range(m):
-            if s[k] > worst and lam[k] == 0.0:
+            if s[k] > worst and not act[k]:
                 p, worst = k, s[k]
         if p < 0:
             return q, True
@@ -111,17 +235,53 @@ def _active_set(s, lam, W, GW, L, r, w, G, tol, max_iter):
                 L[q, q] = np.sqrt(z)
                 W[q] = p
                 GW[q, :] = G[p]
+                act[p] = True
                 q += 1
                 s[p] = 0.0
                 break
             # a multiplier reached zero: that row leaves W, and p is tried again
             lam[W[drop]] = 0.0
-            for j in range(drop, q - 1):
-                W[j] = W[j + 1]
-                GW[j, :] = GW[j + 1]
-            q -= 1
-            _chol_factor(GW, W, q, L)
+            q = _remove(W, act, GW, L, q, drop)
     return q, False
+
+
+@njit
+def _remove(W, act, GW, L, q, j):
+    """Row W[j] leaves W (the factor rebuilt); returns the new q."""
+    act[W[j]] = False
+    for k in range(j, q - 1):
+        W[k] = W[k + 1]
+        GW[k, :] = GW[k + 1]
+    _chol_factor(GW, W, q - 1, L)
+    return q - 1
+
+
+@njit
+def _warm(r0, W, act, q, GW, L, lam, s, r):
+    """A dual-feasible start from the previous active rows for a new point with residuals r0 = A z - b:
+    the multipliers ``G_WW^-1 r0_W``, the most negative row dropped until none is, then lam and s set for
+    x = z - A_W^T lam_W (the projection onto W's rows alone). Returns q."""
+    m = s.shape[0]
+    while q > 0:
+        for j in range(q):
+            r[j] = r0[W[j]]
+        _chol_solve(L, q, r)
+        worst, jw = 0.0, -1
+        for j in range(q):
+            if r[j] < worst:
+                worst, jw = r[j], j
+        if jw < 0:
+            break
+        q = _remove(W, act, GW, L, q, jw)
+    lam[:] = 0.0
+    s[:] = r0
+    for j in range(q):
+        lam[W[j]] = r[j]
+        for k in range(m):
+            s[k] -= r[j] * GW[j, k]
+    for j in range(q):
+        s[W[j]] = 0.0
+    return q
 
 
 @njit

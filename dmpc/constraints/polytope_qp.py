@@ -148,6 +148,33 @@ class PolytopeQP(MatrixSolver[_Const]):
         self.info = info
         return out, okt
 
+    def solve_ball(self, y: torch.Tensor, b: torch.Tensor, center: torch.Tensor,
+                   radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The projection onto ``{A x <= b, ||x - center|| <= radius}``: (N, n) points, (N, m) bounds, (N, n)
+        centers, (N, 1) radii -> (projections (N, n), certified (N,) bool).
+
+        Only the compiled CPU path solves it (:func:`~dmpc.constraints.polytope_kernel.project_polytope_ball`,
+        the polytope's projection along the ball's multiplier); elsewhere every instance comes back
+        uncertified (as ``y``) for the caller's ADMM."""
+        kernel = (jit.kernel("dmpc.constraints.polytope_kernel", "project_polytope_ball")
+                  if self.settings.compiled and y.device.type == "cpu" else None)
+        if kernel is None:
+            return y.clone(), torch.zeros(y.shape[0], dtype=torch.bool, device=y.device)
+        if self._gram is None:
+            self._gram = np.ascontiguousarray(self.A @ self.A.T)
+        yn, bn, cn = (np.ascontiguousarray(t.detach().numpy(), dtype=np.float64) for t in (y, b, center))
+        rn = np.ascontiguousarray(radius.detach().numpy(), dtype=np.float64).reshape(-1)
+        tol = self.settings.tol * (1.0 + np.abs(yn).max(-1, initial=0.0))
+        x = np.empty_like(yn)
+        ok = np.empty(yn.shape[0], dtype=np.bool_)
+        kernel(yn, yn @ self.A.T - bn, self.A, self._gram, cn, rn, tol, self.settings.max_steps or 4 * self.m + 10,
+               x, ok)
+        ok &= (x @ self.A.T - bn).max(-1, initial=-np.inf) <= tol  # the certificate's primal half
+        ok &= np.linalg.norm(x - cn, axis=-1) <= rn + tol
+        x[~ok] = yn[~ok]
+        self.info = PolytopeInfo(inside=0, certified=[int(ok.sum())], uncertified=int((~ok).sum()))
+        return torch.from_numpy(x), torch.from_numpy(ok)
+
     def _solve_torch(self, y: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The batched torch programme (steps 1-4 of the module docstring), on any device."""
         s_ = self.settings
