@@ -28,8 +28,9 @@ about 1.2 s, the 10-step cold plan about 3.6 s, so a short run or a one-off plan
 ``DiffusionSampler.prepare_plans`` records ahead of a run (the realtime clock does, so that recording
 never costs a deadline).
 
-What is recorded: the projection must be :attr:`~dmpc.constraints.base.ConstraintSet.recordable` (a
-fixed sequence of tensor operations: boxes), and the reward's operators must be traceable (a term
+What is recorded: the projection must be :attr:`~dmpc.constraints.base.ConstraintSet.recordable` (boxes
+as their clamps, every other built-in set as one opaque operator that calls its projection at replay
+time, :mod:`dmpc.constraints.opaque`), and the reward's operators must be traceable (a term
 that branches on a tensor's value or whose backward TorchScript cannot hold -- the shipped neural
 reward models' convolutions -- is not). The first :data:`CHECKED_CALLS` plans of each signature also
 run eagerly and must agree within :data:`TOLERANCE` (the eager outputs are returned until then);

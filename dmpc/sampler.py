@@ -592,7 +592,7 @@ class DiffusionSampler:
     # -- the recorded plan ----------------------------------------------------------------------
     def _recordable(self, num_envs: int) -> bool:
         """recorded_plan's conditions: at most MAX_ROWS rows, a model in eval mode (dropout draws from no
-        generator), a projection (if any) that is a fixed sequence of operations, and a reward gradient that
+        generator), a projection (if any) that is recordable (every built-in set), and a reward gradient that
         did not already fail to record (the same operators would)."""
         model = getattr(self.wrapper.model, "eager", self.wrapper.model)  # a CompiledDenoiser runs its module
         return (num_envs * self.n_candidates <= MAX_ROWS and not model.training

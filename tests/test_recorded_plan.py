@@ -204,10 +204,41 @@ def test_a_model_in_training_mode_is_not_recorded() -> None:
     assert sampler.recorder.graphs == 2
 
 
-def test_a_projection_with_no_recordable_form_keeps_the_plan_eager() -> None:
+@pytest.mark.parametrize("kind", ["rate_limit", "box and rate_limit", "polytope"])
+def test_solver_projections_are_recorded_as_one_opaque_operator(kind: str) -> None:
+    """Sets projected by solvers that branch on values (the chain programme, the polytope's active sets)
+    record as one ``dmpc::project`` operator that calls the set's own projection: plans bit for bit."""
     rate = get("constraint", "rate_limit").bind(CTX, {"field": "force", "delta": 0.2}, "constraints.rate")
-    assert not rate.recordable
-    sampler = _sampler(True, constraints=rate)
+    sets = {"rate_limit": rate, "box and rate_limit": Intersection([_box(), rate]),  # type: ignore[list-item]
+            "polytope": get("constraint", "polytope").bind(CTX, {"field": "force", "A": [[1.0, 1.0], [1.0, -1.0]],
+                                                                "b": [0.4, 0.3]}, "constraints.poly")}
+    s = sets[kind]
+    assert s.recordable
+    recorded, eager = _sampler(True, constraints=s), _sampler(False, constraints=s)
+    a, b = _plans(recorded), _plans(eager)
+    assert recorded.recorder is not None and recorded.recorder.graphs == 2 and recorded.recorder.failure is None
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    tau = torch.randn(8, L, LAYOUT.dim, generator=torch.Generator().manual_seed(1)) * 3
+    assert torch.equal(s.project(tau), s.project_recordable(tau))
+    tau[0, 3, 2] = float("nan")  # no check raises inside a graph: NaN comes back for the plan's own check
+    assert torch.equal(s.project_recordable(tau).isnan(), tau.isnan())
+
+
+def test_a_projection_that_cannot_be_recorded_keeps_the_plan_eager() -> None:
+    class Unrecordable(ConstraintSet):
+        name = "unrecordable"
+
+        def project(self, tau: torch.Tensor) -> torch.Tensor:
+            return tau.clamp(-0.5, 0.5)
+
+        def violation(self, tau: torch.Tensor) -> torch.Tensor:
+            return (tau.abs() - 0.5).clamp_min(0.0).flatten(1).amax(-1)
+
+        @property
+        def recordable(self) -> bool:
+            return False
+
+    sampler = _sampler(True, constraints=Unrecordable())
     _plans(sampler, RECORD_AFTER + 1)
     assert sampler.recorder is not None and sampler.recorder.graphs == 0 and sampler.recorder.failure is None
 

@@ -33,14 +33,20 @@ class ConstraintSet(ABC):
 
     @property
     def recordable(self) -> bool:
-        """True when :meth:`project_recordable` exists: the projection as a fixed sequence of tensor
-        operations, so that a plan can be recorded as one graph (:mod:`dmpc.recorded_plan`)."""
-        return False
+        """True when :meth:`project_recordable` exists, so that a plan can be recorded as one graph
+        (:mod:`dmpc.recorded_plan`). Every set has one: by default its :meth:`project` as one opaque
+        operator (:mod:`dmpc.constraints.opaque`); a subclass whose projection cannot run at an arbitrary
+        point of a replayed graph returns False."""
+        return True
 
     def project_recordable(self, tau: torch.Tensor) -> torch.Tensor:
-        """:meth:`project` without its host-side checks (no NaN test, no branch on values): the same output
-        for finite input, NaN carried through for the plan's own check. Only where :attr:`recordable`."""
-        raise NotImplementedError(f"{self.name}: no recordable projection")
+        """:meth:`project` as a recorded graph can hold it, with no host-side check that raises: the same
+        output for finite input, NaN carried through for the plan's own check. By default one opaque
+        operator that calls :meth:`project` at replay time; sets with a fixed sequence of tensor
+        operations (boxes) give those instead."""
+        from dmpc.constraints.opaque import project_opaque
+
+        return project_opaque(self, tau)
 
 
 def all_finite(x: torch.Tensor) -> torch.Tensor:

@@ -124,21 +124,18 @@ class Intersection(ConstraintSet):
         self.dykstra_last_iters = it
         return x.to(tau.dtype)
 
-    @property
-    def recordable(self) -> bool:
-        """Boxes without rate limits only: their joint projection is the members' clamps one after the other
-        (clamps onto nested intervals), what the fast path's clamp component computes."""
+    def project_recordable(self, tau: torch.Tensor) -> torch.Tensor:
+        """Boxes without rate limits: the members' clamps one after the other (clamps onto nested
+        intervals, what the fast path's clamp component computes), as tensor operations; any other
+        intersection: its :meth:`project` as one opaque operator (:mod:`dmpc.constraints.opaque`)."""
         from dmpc.constraints.box import Box
 
-        return not self.others and self.method == "fast" and all(
-            isinstance(s, Box) and s.rate is None for s in self.members)
-
-    def project_recordable(self, tau: torch.Tensor) -> torch.Tensor:
-        if not self.recordable:
-            raise NotImplementedError(f"{self.name}: no recordable projection")
-        for s in self.members:
-            tau = s.project_recordable(tau)
-        return tau
+        if not self.others and self.method == "fast" and all(isinstance(s, Box) and s.rate is None
+                                                             for s in self.members):
+            for s in self.members:
+                tau = s.project_recordable(tau)
+            return tau
+        return super().project_recordable(tau)
 
     def violation(self, tau: torch.Tensor) -> torch.Tensor:
         return torch.stack([s.violation(tau) for s in self.sets], 0).amax(0)
