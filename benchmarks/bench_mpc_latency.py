@@ -47,7 +47,8 @@ model calls are its denoising steps at B = E N plus, for a warm plan, the prior 
 ROWS operators by self CPU time, plus the share of the plans spent in the model, the reward
 (guidance and ranking), the projection and the prior tail (``record_function`` labels put on those
 callables by this script; the sampler itself is not changed). Use ``--switch-every`` larger than
-``--ticks`` so that only the first plan is cold.
+``--ticks`` so that only the first plan is cold. A profiled run plans op by op (as
+``--no-record-plans``): a recorded plan is one graph, whose operators the labels cannot split.
 """
 
 from __future__ import annotations
@@ -394,7 +395,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--record-plans", action=argparse.BooleanOptionalAction, default=True,
                     help="record whole plans as graphs, as build_planner does (--no-record-plans: op by op)")
     ap.add_argument("--profile", type=int, default=0, metavar="ROWS",
-                    help="torch.profiler over the ticks after the warm-up: print the top ROWS ops (0: off)")
+                    help="torch.profiler over the ticks after the warm-up: print the top ROWS ops (0: off); "
+                         "plans op by op")
     toy = ap.add_argument_group("toy model")
     toy.add_argument("--horizon", type=int, default=11, help="H")
     toy.add_argument("--steps", type=int, default=10, help="K, DDPM steps")
@@ -402,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
     toy.add_argument("--train-steps", type=int, default=800, help="0: an untrained model (latency is the same)")
     toy.add_argument("--guidance-scale", type=float, default=100.0)
     args = ap.parse_args(argv)
+    if args.profile:
+        args.record_plans = False  # the labels split an op-by-op plan; a recorded plan is one graph
 
     try:
         from dmpc.device import resolve_device
@@ -420,7 +424,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{args.switch_every} ticks, first {args.skip_plans} plans skipped")
         print(f"denoiser paths {', '.join(args.compile)}; GEMM rate {gemm:.1f} GFLOP/s (one {GEMM_N}^3 float32 "
               f"matmul, median of 200, measured at start); whole plans "
-              f"{'recorded as graphs where they can be' if args.record_plans else 'op by op (--no-record-plans)'}")
+              f"{'recorded as graphs where they can be' if args.record_plans else 'op by op'}"
+              f"{'' if args.record_plans else ' (--no-record-plans or --profile)'}")
         rows = []
         for c in args.configs:
             for mode in args.compile:  # each config under every path in turn, so the ratios come from one run
