@@ -149,10 +149,9 @@ def check_feasible(x: np.ndarray, y: np.ndarray, lower: np.ndarray, upper: np.nd
 
 
 # -- exactness ------------------------------------------------------------------------------------
-@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("kind", ["symmetric", "asymmetric", "increasing", "unbounded"])
 @pytest.mark.parametrize("box", [False, True])
-def test_chain_is_the_brute_force_projection(kind: str, box: bool, path: str) -> None:
+def test_chain_is_the_brute_force_projection(kind: str, box: bool) -> None:
     rng = np.random.default_rng(2 * ["symmetric", "asymmetric", "increasing", "unbounded"].index(kind) + box)
     for n in (2, 3, 4) if box else (2, 3, 4, 5):  # 3^(2n-1) active sets per point with bounds
         N = 8
@@ -166,15 +165,15 @@ def test_chain_is_the_brute_force_projection(kind: str, box: bool, path: str) ->
         y = 10 ** rng.uniform(-1, 1) * rng.normal(size=(lower.shape[0], n))
         if y.shape[0] == 0:
             continue
-        x = solve(y, lower, upper, low if box else None, high if box else None, path)
         ref = brute_force(y, lower, upper, low, high)
-        assert np.abs(x - ref).max() <= EXACT * (1 + np.abs(y).max()), (n, kind)
-        check_feasible(x, y, lower, upper, low, high)
+        for path in PATHS:
+            x = solve(y, lower, upper, low if box else None, high if box else None, path)
+            assert np.abs(x - ref).max() <= EXACT * (1 + np.abs(y).max()), (n, kind, path)
+            check_feasible(x, y, lower, upper, low, high)
 
 
-@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("box", [False, True])
-def test_long_chains_match_cvxpy(box: bool, path: str) -> None:
+def test_long_chains_match_cvxpy(box: bool) -> None:
     rng = np.random.default_rng(11 + box)
     for n, kind in [(12, "symmetric"), (12, "unbounded"), (24, "asymmetric"), (40, "symmetric")]:
         N = 16
@@ -185,12 +184,13 @@ def test_long_chains_match_cvxpy(box: bool, path: str) -> None:
             keep = feasible_rows(lower, upper, low, high)
             lower, upper, low, high = lower[keep], upper[keep], low[keep], high[keep]
         y = 3.0 * rng.normal(size=(lower.shape[0], n))
-        x = solve(y, lower, upper, low, high, path)
         ref = clarabel(y, lower, upper, low, high)
-        assert np.abs(x - ref).max() <= CVX * (1 + np.abs(y).max()), (n, kind)
-        check_feasible(x, y, lower, upper, low, high)
-        # the DP is exact, cvxpy only accurate: the DP is never farther from y
-        assert ((x - y) ** 2).sum() <= ((ref - y) ** 2).sum() * (1 + 1e-9) + 1e-12
+        for path in PATHS:
+            x = solve(y, lower, upper, low, high, path)
+            assert np.abs(x - ref).max() <= CVX * (1 + np.abs(y).max()), (n, kind, path)
+            check_feasible(x, y, lower, upper, low, high)
+            # the DP is exact, cvxpy only accurate: the DP is never farther from y
+            assert ((x - y) ** 2).sum() <= ((ref - y) ** 2).sum() * (1 + 1e-9) + 1e-12
 
 
 @pytest.mark.parametrize("path", PATHS)

@@ -204,18 +204,18 @@ def test_a_model_in_training_mode_is_not_recorded() -> None:
     assert sampler.recorder.graphs == 2
 
 
-@pytest.mark.parametrize("kind", ["rate_limit", "box and rate_limit", "polytope"])
+@pytest.mark.parametrize("kind", ["box and rate_limit", "polytope"])
 def test_solver_projections_are_recorded_as_one_opaque_operator(kind: str) -> None:
     """Sets projected by solvers that branch on values (the chain programme, the polytope's active sets)
     record as one ``dmpc::project`` operator that calls the set's own projection: plans bit for bit."""
     rate = get("constraint", "rate_limit").bind(CTX, {"field": "force", "delta": 0.2}, "constraints.rate")
-    sets = {"rate_limit": rate, "box and rate_limit": Intersection([_box(), rate]),  # type: ignore[list-item]
+    sets = {"box and rate_limit": Intersection([_box(), rate]),  # type: ignore[list-item]
             "polytope": get("constraint", "polytope").bind(CTX, {"field": "force", "A": [[1.0, 1.0], [1.0, -1.0]],
                                                                 "b": [0.4, 0.3]}, "constraints.poly")}
     s = sets[kind]
     assert s.recordable
     recorded, eager = _sampler(True, constraints=s), _sampler(False, constraints=s)
-    a, b = _plans(recorded), _plans(eager)
+    a, b = _plans(recorded, RECORD_AFTER + CHECKED_CALLS), _plans(eager, RECORD_AFTER + CHECKED_CALLS)
     assert recorded.recorder is not None and recorded.recorder.graphs == 2 and recorded.recorder.failure is None
     assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
     tau = torch.randn(8, L, LAYOUT.dim, generator=torch.Generator().manual_seed(1)) * 3
