@@ -373,3 +373,30 @@ def test_compiled_kernels_cache_outside_the_package(tmp_path: Path, monkeypatch:
 
     assert Path(numba.config.CACHE_DIR).resolve() != Path(chain_kernel.__file__).parent.resolve()
     assert not list(Path(chain_kernel.__file__).parent.glob("__pycache__/*.nbi"))
+
+
+def test_without_numba_the_torch_programmes_project_and_say_so_once(monkeypatch: pytest.MonkeyPatch,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """A broken install (numba missing): one line on stderr, and every projection still exact on the torch path."""
+    import importlib
+
+    real = importlib.import_module
+
+    def no_kernels(name: str, *args: object) -> object:
+        if name.endswith("_kernel"):
+            raise ImportError("No module named 'numba'")
+        return real(name, *args)
+
+    jit.kernel.cache_clear()
+    monkeypatch.setattr(importlib, "import_module", no_kernels)
+    try:
+        rng = np.random.default_rng(23)
+        lower, upper = random_chain(rng, 6, 12, "asymmetric")
+        y = 3.0 * rng.normal(size=(6, 12))
+        x = ChainEngine(lower, upper).solve(torch.as_tensor(y)[None]).numpy()[0]
+        ChainEngine(lower, upper).solve(torch.as_tensor(y)[None])
+        assert np.abs(x - solve(y, lower, upper, path="torch")).max() == 0.0
+        err = capsys.readouterr().err
+        assert err.count("compiled projections unavailable") == 1 and "numba" in err
+    finally:
+        jit.kernel.cache_clear()
