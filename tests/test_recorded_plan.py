@@ -50,7 +50,7 @@ def _sampler(record: bool, *, mode: str = "x0", scheduler: object | None = None,
                             guidance_mode=mode, trace_reward_gradient=True, record_plans=record)  # type: ignore[arg-type]
 
 
-def _plans(sampler: DiffusionSampler, n: int = RECORD_AFTER + CHECKED_CALLS + 2) -> list[torch.Tensor]:
+def _plans(sampler: DiffusionSampler, n: int = RECORD_AFTER + CHECKED_CALLS + 1) -> list[torch.Tensor]:
     """n cold and n warm-started plans (prior tail included) from one seeded generator."""
     gen = torch.Generator().manual_seed(5)
     skip = min(7, sampler.scheduler.num_inference_steps - 2)
