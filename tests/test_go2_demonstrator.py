@@ -171,3 +171,28 @@ def test_batched_demonstrator_forwards_the_domain() -> None:
         assert demo.plant is not None and demo.plant.friction == env.params.contact_friction, i
         assert demo.plant.mass == pytest.approx(C.TOTAL_MASS + env.params.added_mass)
         np.testing.assert_allclose(demo.plant.strength, env.params.motor_strength)
+
+
+def test_the_shipped_action_rate_limit_admits_the_demonstrators_gait() -> None:
+    """constraints/action_rate.yaml bounds the per-step action change; the trot the prior learned from the
+    demonstrator must fit it but for its rare swing spikes (a limit of 0.2 cut a third of it: no walking)."""
+    from pathlib import Path
+
+    import yaml
+
+    import dmpc.conf
+
+    spec = yaml.safe_load((Path(dmpc.conf.__file__).parent / "constraints" / "action_rate.yaml").read_text())
+    delta = float(spec["params"]["delta"])
+    env = Go2Env(command={"mode": "schedule", "schedule": [(4.0, 0.5, 0.0, 0.0)]}, episode_length_s=4.0)
+    demo = Demonstrator(env.config)
+    obs, info = env.reset(seed=0)
+    demo.reset(env)
+    actions = []
+    for _ in range(150):
+        actions.append(demo.act(obs, info))
+        obs, _, terminated, _, info = env.step(actions[-1])
+        assert not terminated
+    steps = np.abs(np.diff(np.array(actions), axis=0))
+    assert (steps > delta).mean() <= 0.01  # at most 1 % of joint-steps clipped
+    assert (steps > 0.2).mean() >= 0.2  # the gait itself moves faster than the old limit allowed
