@@ -15,9 +15,12 @@ import numpy as np
 
 from dmpc.constraints.jit import njit
 
+Array = np.ndarray  # float64 unless the docstring says otherwise (numba ignores annotations)
+
 
 @njit
-def project_chains(y, lower, upper, dlo, dhi, scale, box, out):
+def project_chains(y: Array, lower: Array, upper: Array, dlo: Array, dhi: Array, scale: Array, box: bool,
+                   out: Array) -> None:
     """Writes into ``out`` (B, C, n) the projection of every chain ``y[i, c]`` (B, C, n), all float64.
 
     ``lower``/``upper`` (C, n-1) bound the steps; with ``box``, ``dlo``/``dhi`` (C, n) are the entry
@@ -40,7 +43,7 @@ def project_chains(y, lower, upper, dlo, dhi, scale, box, out):
 
 
 @njit
-def _inside(y, lower, upper, dlo, dhi, box):
+def _inside(y: Array, lower: Array, upper: Array, dlo: Array, dhi: Array, box: bool) -> bool:
     for t in range(y.shape[0] - 1):
         d = y[t + 1] - y[t]
         if not (d >= lower[t] and d <= upper[t]):
@@ -49,7 +52,7 @@ def _inside(y, lower, upper, dlo, dhi, box):
 
 
 @njit
-def _inside_entries(x, dlo, dhi):
+def _inside_entries(x: Array, dlo: Array, dhi: Array) -> bool:
     for t in range(x.shape[0]):  # noqa: SIM110 - numba compiles no generator
         if not (x[t] >= dlo[t] and x[t] <= dhi[t]):
             return False
@@ -57,7 +60,8 @@ def _inside_entries(x, dlo, dhi):
 
 
 @njit
-def _dp(y, lower, upper, dlo, dhi, bound_scale, box, out, work):
+def _dp(y: Array, lower: Array, upper: Array, dlo: Array, dhi: Array, bound_scale: float, box: bool, out: Array,
+        work: Array) -> None:
     """One chain's programme (see dmpc.constraints.chain): forward over t, then the clamped backward pass."""
     n = y.shape[0]
     if n == 1:
@@ -94,7 +98,7 @@ def _dp(y, lower, upper, dlo, dhi, bound_scale, box, out, work):
 
 
 @njit
-def _forward_steps(y, lo, up, tie, b, v, s, xs):
+def _forward_steps(y: Array, lo: Array, up: Array, tie: float, b: Array, v: Array, s: Array, xs: Array) -> None:
     """The forward pass with step bounds only (chain._dp_steps): x*_t into ``xs``.
 
     One pass over the breakpoints per step shifts them, adds the next quadratic and finds the next
@@ -127,7 +131,7 @@ def _forward_steps(y, lo, up, tie, b, v, s, xs):
 
 
 @njit
-def _forward_box(y, lo, up, dlo, dhi, b, v, xs):
+def _forward_box(y: Array, lo: Array, up: Array, dlo: Array, dhi: Array, b: Array, v: Array, xs: Array) -> None:
     """The forward pass with entry bounds (chain._dp_box): x*_t, clamped to the domain, into ``xs``."""
     n = y.shape[0]
     m = 2  # breakpoints in use
@@ -165,7 +169,7 @@ def _forward_box(y, lo, up, dlo, dhi, b, v, xs):
 
 
 @njit
-def _neighbours(v, m):
+def _neighbours(v: Array, m: int) -> tuple[int, int]:
     """The largest negative value's index and the smallest nonnegative one's (ties: the first)."""
     il, ir = -1, -1
     for j in range(m):
@@ -178,7 +182,7 @@ def _neighbours(v, m):
 
 
 @njit
-def _value_at_clamp(b, v, m, x, z):
+def _value_at_clamp(b: Array, v: Array, m: int, x: float, z: float) -> float:
     """g at the clamped minimiser x: its left limit when x < z, right limit when x > z (chain._value_at_clamp)."""
     il, ir = -1, -1
     for j in range(m):

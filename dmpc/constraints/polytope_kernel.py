@@ -31,9 +31,12 @@ import numpy as np
 
 from dmpc.constraints.jit import njit
 
+Array = np.ndarray  # float64 unless the docstring says otherwise (numba ignores annotations)
+
 
 @njit
-def project_polytope(y, r0, A, G, tol, max_iter, x_out, ok_out):
+def project_polytope(y: Array, r0: Array, A: Array, G: Array, tol: Array, max_iter: int, x_out: Array,
+                     ok_out: Array) -> None:
     """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i}`` into ``x_out`` (N, n), given the
     residuals ``r0 = A y - b`` (N, m), ``G = A A^T`` and ``tol`` (N,); ``ok_out`` (N,): the active set
     converged with nonnegative multipliers (the caller checks ``A x <= b + tol``)."""
@@ -61,7 +64,8 @@ def project_polytope(y, r0, A, G, tol, max_iter, x_out, ok_out):
 
 
 @njit
-def project_polytope_ball(y, r0, A, G, center, radius, tol, max_iter, x_out, ok_out):
+def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array, radius: Array, tol: Array,
+                          max_iter: int, x_out: Array, ok_out: Array) -> None:
     """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i, ||x - c_i|| <= R_i}`` into ``x_out``,
     given ``r0 = A y - b`` (N, m), ``center`` (N, n) and ``radius`` (N,); ``ok_out`` as :func:`project_polytope`
     (the caller checks ``A x <= b + tol`` and ``||x - c|| <= R + tol``).
@@ -163,7 +167,8 @@ def project_polytope_ball(y, r0, A, G, center, radius, tol, max_iter, x_out, ok_
 
 
 @njit
-def _affine_piece(rz, Ad, theta, A, W, q, L, r, d, e, v):
+def _affine_piece(rz: Array, Ad: Array, theta: float, A: Array, W: Array, q: int, L: Array, r: Array, d: Array,
+                  e: Array, v: Array) -> None:
     """e and v of x(theta') - c = e + theta' v on the active rows W (see project_polytope_ball)."""
     n = d.shape[0]
     e[:] = 0.0
@@ -183,7 +188,8 @@ def _affine_piece(rz, Ad, theta, A, W, q, L, r, d, e, v):
 
 
 @njit
-def _active_set(s, lam, W, act, q, GW, L, r, w, G, tol, max_iter):
+def _active_set(s: Array, lam: Array, W: Array, act: Array, q: int, GW: Array, L: Array, r: Array, w: Array,
+                G: Array, tol: float, max_iter: int) -> tuple[int, bool]:
     """Steps 2-4 for one point from q active rows W (their factor in L, multipliers >= 0 in lam), updating
     s (= A x - b), lam, W and act (W's membership) in place; returns (q, converged)."""
     m = s.shape[0]
@@ -246,7 +252,7 @@ def _active_set(s, lam, W, act, q, GW, L, r, w, G, tol, max_iter):
 
 
 @njit
-def _remove(W, act, GW, L, q, j):
+def _remove(W: Array, act: Array, GW: Array, L: Array, q: int, j: int) -> int:
     """Row W[j] leaves W (the factor rebuilt); returns the new q."""
     act[W[j]] = False
     for k in range(j, q - 1):
@@ -257,7 +263,7 @@ def _remove(W, act, GW, L, q, j):
 
 
 @njit
-def _warm(r0, W, act, q, GW, L, lam, s, r):
+def _warm(r0: Array, W: Array, act: Array, q: int, GW: Array, L: Array, lam: Array, s: Array, r: Array) -> int:
     """A dual-feasible start from the previous active rows for a new point with residuals r0 = A z - b:
     the multipliers ``G_WW^-1 r0_W``, the most negative row dropped until none is, then lam and s set for
     x = z - A_W^T lam_W (the projection onto W's rows alone). Returns q."""
@@ -285,7 +291,7 @@ def _warm(r0, W, act, q, GW, L, lam, s, r):
 
 
 @njit
-def _polish(r0, A, W, q, L, r, tol, x):
+def _polish(r0: Array, A: Array, W: Array, q: int, L: Array, r: Array, tol: float, x: Array) -> bool:
     """Step 5: lam_W = G_WW^-1 (A_W y - b_W) solved directly, x = y - A_W^T lam_W (x holds y); False when
     a multiplier is negative."""
     n = x.shape[0]
@@ -301,7 +307,7 @@ def _polish(r0, A, W, q, L, r, tol, x):
 
 
 @njit
-def _chol_factor(GW, W, q, L):
+def _chol_factor(GW: Array, W: Array, q: int, L: Array) -> bool:
     """L L^T = G_WW (the first q active rows); False when it is not positive definite (dependent rows)."""
     for i in range(q):
         for j in range(i + 1):
@@ -318,14 +324,14 @@ def _chol_factor(GW, W, q, L):
 
 
 @njit
-def _chol_solve(L, q, r):
+def _chol_solve(L: Array, q: int, r: Array) -> None:
     """r <- (L L^T)^-1 r for the first q entries."""
     _forward(L, q, r)
     _backward(L, q, r)
 
 
 @njit
-def _forward(L, q, r):
+def _forward(L: Array, q: int, r: Array) -> None:
     """r <- L^-1 r (the first q entries)."""
     for i in range(q):
         acc = r[i]
@@ -335,7 +341,7 @@ def _forward(L, q, r):
 
 
 @njit
-def _backward(L, q, r):
+def _backward(L: Array, q: int, r: Array) -> None:
     """r <- L^-T r (the first q entries)."""
     for i in range(q - 1, -1, -1):
         acc = r[i]
