@@ -109,6 +109,7 @@ def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array
             dn += d[j] * d[j]
         dn = np.sqrt(dn)
         theta, lo, hi = (R / dn if dn > R else 1.0), 0.0, 1.0
+        tried_one = False  # theta = 1 evaluated (then hi = 1 is a measured bound, not the default)
         for k in range(m):
             rz[k] = r0[i, k] - (1.0 - theta) * Ad[k]  # A z - b for z = c + theta d = y - (1 - theta) d
         s[:] = rz
@@ -129,6 +130,7 @@ def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array
             phi = np.sqrt(phi)
             if phi <= R + ti and (theta == 1.0 or phi >= R - ti):
                 break  # in the ball at theta = 1, or on the sphere
+            tried_one |= theta == 1.0
             if phi > R:
                 hi = theta
             else:
@@ -147,9 +149,9 @@ def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array
                 root = (-b2 + np.sqrt(disc)) / (2.0 * a2)
                 if lo < root < hi:
                     nxt = root
-                elif root >= hi == 1.0:
+                elif root >= hi == 1.0 and not tried_one:
                     nxt = 1.0  # the sphere lies beyond theta = 1 on this piece: try y itself
-            elif a2 <= 1e-300 and hi == 1.0:
+            elif a2 <= 1e-300 and hi == 1.0 and not tried_one:
                 nxt = 1.0  # x does not move with theta on this piece
             if not hi - lo > 1e-15 * hi:
                 ok = False
