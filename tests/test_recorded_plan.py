@@ -303,3 +303,13 @@ def test_the_controller_leaves_recording_out_of_plan_latency() -> None:
             ctrl.act(S0)
         lat = ctrl.stats()["latency_ms"]
     assert len(lat) >= 2 and max(lat) < 400.0  # the plans themselves take well under 0.4 s
+
+
+def test_without_torch_custom_ops_solver_projections_are_not_recordable(monkeypatch: pytest.MonkeyPatch) -> None:
+    """torch < 2.4 has no torch.library.custom_op: such sets say so and plan op by op; boxes still record."""
+    from dmpc.constraints import opaque
+
+    monkeypatch.setattr(opaque, "AVAILABLE", False)
+    rate = get("constraint", "rate_limit").bind(CTX, {"field": "force", "delta": 0.2}, "constraints.rate")
+    assert not rate.recordable and not Intersection([_box(), rate]).recordable  # type: ignore[list-item]
+    assert _box().recordable and Intersection([_box(), _box()]).recordable  # type: ignore[attr-defined,list-item]

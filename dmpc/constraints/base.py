@@ -37,7 +37,9 @@ class ConstraintSet(ABC):
         (:mod:`dmpc.recorded_plan`). Every set has one: by default its :meth:`project` as one opaque
         operator (:mod:`dmpc.constraints.opaque`); a subclass whose projection cannot run at an arbitrary
         point of a replayed graph returns False."""
-        return True
+        from dmpc.constraints import opaque
+
+        return opaque.AVAILABLE
 
     def project_recordable(self, tau: torch.Tensor) -> torch.Tensor:
         """:meth:`project` as a recorded graph can hold it, with no host-side check that raises: the same

@@ -124,14 +124,22 @@ class Intersection(ConstraintSet):
         self.dykstra_last_iters = it
         return x.to(tau.dtype)
 
+    @property
+    def _boxes_only(self) -> bool:
+        from dmpc.constraints.box import Box
+
+        return not self.others and self.method == "fast" and all(isinstance(s, Box) and s.rate is None
+                                                                 for s in self.members)
+
+    @property
+    def recordable(self) -> bool:
+        return self._boxes_only or super().recordable
+
     def project_recordable(self, tau: torch.Tensor) -> torch.Tensor:
         """Boxes without rate limits: the members' clamps one after the other (clamps onto nested
         intervals, what the fast path's clamp component computes), as tensor operations; any other
         intersection: its :meth:`project` as one opaque operator (:mod:`dmpc.constraints.opaque`)."""
-        from dmpc.constraints.box import Box
-
-        if not self.others and self.method == "fast" and all(isinstance(s, Box) and s.rate is None
-                                                             for s in self.members):
+        if self._boxes_only:
             for s in self.members:
                 tau = s.project_recordable(tau)
             return tau

@@ -27,9 +27,9 @@ if TYPE_CHECKING:
     from dmpc.constraints.base import ConstraintSet
 
 _SETS: weakref.WeakValueDictionary[int, ConstraintSet] = weakref.WeakValueDictionary()
+AVAILABLE = hasattr(torch.library, "custom_op")  # torch >= 2.4; with an older torch such sets plan op by op
 
 
-@torch.library.custom_op("dmpc::project", mutates_args=())
 def _project(tau: torch.Tensor, key: int) -> torch.Tensor:
     """(B, L, D) -> (B, L, D): the set ``key``'s projection of tau (tau itself, copied, when not finite)."""
     if not bool(all_finite(tau)):
@@ -38,9 +38,12 @@ def _project(tau: torch.Tensor, key: int) -> torch.Tensor:
     return out.clone() if out.data_ptr() == tau.data_ptr() else out  # an operator may not return its input
 
 
-@_project.register_fake
-def _(tau: torch.Tensor, key: int) -> torch.Tensor:
+def _fake(tau: torch.Tensor, key: int) -> torch.Tensor:
     return torch.empty_like(tau)
+
+
+if AVAILABLE:
+    torch.library.custom_op("dmpc::project", _project, mutates_args=()).register_fake(_fake)
 
 
 def project_opaque(constraint: ConstraintSet, tau: torch.Tensor) -> torch.Tensor:
