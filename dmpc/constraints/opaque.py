@@ -35,7 +35,8 @@ def _project(tau: torch.Tensor, key: int) -> torch.Tensor:
     if not bool(all_finite(tau)):
         return tau.clone()
     out = _SETS[key].project(tau)
-    return out.clone() if out.data_ptr() == tau.data_ptr() else out  # an operator may not return its input
+    aliases = out.untyped_storage().data_ptr() == tau.untyped_storage().data_ptr()
+    return out.clone() if aliases else out  # an operator may not return (a view of) its input
 
 
 def _fake(tau: torch.Tensor, key: int) -> torch.Tensor:
