@@ -10,7 +10,9 @@ The trajectories are (B, 12, 60) on the Go2 layout (48 state columns, the 12-wid
 planner's H = 11 plus the current step. Rows: the shipped snippets and the intersections the
 shipped tasks compose (``constraints/*.yaml``, ``tasks/*.yaml``), and one of every other built-in
 type on the action: a box with a rate (exact, as an intersection), a 30-row polytope, 2- and 1-norm
-balls, 3 affine equalities, and the polytope intersected with a 2-ball.
+balls, 3 affine equalities, and the polytope intersected with a 2-ball. On the CPU the rate-limit, polytope
+and polytope + ball rows run the numba-compiled kernels (``dmpc/constraints/jit.py``; compiled once per
+machine before the first timed call); ``--device cuda`` times the batched torch programmes and the ADMM.
 
 Every timed call projects a fresh batch (``--inputs random``: every entry ~ N(0, 2^2), so most
 candidates violate the set with many constraints active); the first call of each row (cvxpy
