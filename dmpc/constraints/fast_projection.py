@@ -174,15 +174,21 @@ class _PolytopeGroup(_AdmmGroup):
     bound: np.ndarray | None = None  # (C, m1): the one-sided rows' bounds per component
 
     def solve(self, y: torch.Tensor) -> torch.Tensor:
-        assert self.qp is not None and self.engine is not None
+        assert self.engine is not None
         B, C, n = y.shape
         yf = y.reshape(B * C, n)
-        x, ok = self.qp.solve(yf, self.per_instance("bound", B, y.device))
+        x, ok = self._certified(yf, B)
         if not bool(ok.all()):
             bad = torch.nonzero(~ok).squeeze(-1)
-            lo, hi = (self.per_instance(k, B, y.device)[bad] for k in ("lo", "hi"))  # type: ignore[index]
-            x[bad] = self.engine.solve(yf[bad], lo, hi)
+            args = (None if (t := self.per_instance(k, B, y.device)) is None else t[bad]
+                    for k in ("lo", "hi", "center", "radius"))
+            x[bad] = self.engine.solve(yf[bad], *args)  # type: ignore[arg-type]
         return x.reshape(B, C, n)
+
+    def _certified(self, yf: torch.Tensor, B: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The QP's projections of the (B * C, n) instances and which of them it certified."""
+        assert self.qp is not None
+        return self.qp.solve(yf, self.per_instance("bound", B, yf.device))
 
 
 @dataclass
@@ -193,17 +199,10 @@ class _PolytopeBallGroup(_PolytopeGroup):
     ball_center: np.ndarray | None = None  # (C, n)
     ball_radius: np.ndarray | None = None  # (C, 1)
 
-    def solve(self, y: torch.Tensor) -> torch.Tensor:
-        assert self.qp is not None and self.engine is not None
-        B, C, n = y.shape
-        yf = y.reshape(B * C, n)
-        x, ok = self.qp.solve_ball(yf, *(self.per_instance(k, B, y.device)  # type: ignore[misc]
-                                         for k in ("bound", "ball_center", "ball_radius")))
-        if not bool(ok.all()):
-            bad = torch.nonzero(~ok).squeeze(-1)
-            args = (self.per_instance(k, B, y.device)[bad] for k in ("lo", "hi", "center", "radius"))  # type: ignore[index]
-            x[bad] = self.engine.solve(yf[bad], *args)
-        return x.reshape(B, C, n)
+    def _certified(self, yf: torch.Tensor, B: int) -> tuple[torch.Tensor, torch.Tensor]:
+        assert self.qp is not None
+        return self.qp.solve_ball(yf, *(self.per_instance(k, B, yf.device)  # type: ignore[misc]
+                                        for k in ("bound", "ball_center", "ball_radius")))
 
 
 def _polytope_ball(local: np.ndarray, eq: np.ndarray, balls: Sequence[BallRows], lo: np.ndarray, hi: np.ndarray,

@@ -42,6 +42,7 @@ points, which is why the correction runs only once before more interior-point st
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -101,7 +102,6 @@ class PolytopeQP(MatrixSolver[_Const]):
         self.settings = settings or PolytopeSettings()
         self.info = PolytopeInfo()
         self._consts: dict[str, _Const] = {}
-        self._gram: np.ndarray | None = None  # A A^T for the compiled path
 
     def _build_const(self, device: torch.device) -> _Const:
         A = torch.as_tensor(self.A, dtype=F64, device=device)
@@ -125,17 +125,11 @@ class PolytopeQP(MatrixSolver[_Const]):
 
     def _solve_compiled(self, y: torch.Tensor, b: torch.Tensor,
                         kernel: Callable[..., None]) -> tuple[torch.Tensor, torch.Tensor]:
-        if self._gram is None:
-            self._gram = np.ascontiguousarray(self.A @ self.A.T)
-        yn = np.ascontiguousarray(y.detach().numpy(), dtype=np.float64)
-        bn = np.ascontiguousarray(b.detach().numpy(), dtype=np.float64)
-        tol = self.settings.tol * (1.0 + np.abs(yn).max(-1, initial=0.0))
-        x = np.empty_like(yn)
-        ok = np.empty(yn.shape[0], dtype=np.bool_)
+        yn, bn, tol = self._numpy_inputs(y, b)
         r0 = yn @ self.A.T - bn  # A y - b: one GEMM for the batch
-        kernel(yn, r0, self.A, self._gram, tol, self.settings.max_steps or 4 * self.m + 10, x, ok)
-        ok &= (x @ self.A.T - bn).max(-1, initial=-np.inf) <= tol  # the certificate's primal half
-        x[~ok] = yn[~ok]
+        x, ok = np.empty_like(yn), np.empty(yn.shape[0], dtype=np.bool_)
+        kernel(yn, r0, self.A, self.gram, tol, self.step_budget, x, ok)
+        self._certify(x, ok, yn, bn, tol)
         out, okt = torch.from_numpy(x), torch.from_numpy(ok)
         inside = int((r0.max(-1, initial=-np.inf) <= tol).sum())
         info = PolytopeInfo(inside=inside, certified=[int(ok.sum()) - inside])
@@ -160,20 +154,37 @@ class PolytopeQP(MatrixSolver[_Const]):
                   if self.settings.compiled and y.device.type == "cpu" else None)
         if kernel is None:
             return y.clone(), torch.zeros(y.shape[0], dtype=torch.bool, device=y.device)
-        if self._gram is None:
-            self._gram = np.ascontiguousarray(self.A @ self.A.T)
-        yn, bn, cn = (np.ascontiguousarray(t.detach().numpy(), dtype=np.float64) for t in (y, b, center))
+        yn, bn, tol = self._numpy_inputs(y, b)
+        cn = np.ascontiguousarray(center.detach().numpy(), dtype=np.float64)
         rn = np.ascontiguousarray(radius.detach().numpy(), dtype=np.float64).reshape(-1)
-        tol = self.settings.tol * (1.0 + np.abs(yn).max(-1, initial=0.0))
-        x = np.empty_like(yn)
-        ok = np.empty(yn.shape[0], dtype=np.bool_)
-        kernel(yn, yn @ self.A.T - bn, self.A, self._gram, cn, rn, tol, self.settings.max_steps or 4 * self.m + 10,
-               x, ok)
-        ok &= (x @ self.A.T - bn).max(-1, initial=-np.inf) <= tol  # the certificate's primal half
-        ok &= np.linalg.norm(x - cn, axis=-1) <= rn + tol
-        x[~ok] = yn[~ok]
+        x, ok = np.empty_like(yn), np.empty(yn.shape[0], dtype=np.bool_)
+        kernel(yn, yn @ self.A.T - bn, self.A, self.gram, cn, rn, tol, self.step_budget, x, ok)
+        ok &= np.linalg.norm(x - cn, axis=-1) <= rn + tol  # the ball's half of the certificate
+        self._certify(x, ok, yn, bn, tol)
         self.info = PolytopeInfo(inside=0, certified=[int(ok.sum())], uncertified=int((~ok).sum()))
         return torch.from_numpy(x), torch.from_numpy(ok)
+
+    @functools.cached_property
+    def gram(self) -> np.ndarray:
+        """(m, m) ``A A^T``, the compiled kernels' only use of the rows besides A itself."""
+        return np.ascontiguousarray(self.A @ self.A.T)
+
+    @property
+    def step_budget(self) -> int:
+        """The compiled active-set method's steps per point: ``settings.max_steps``, else 4 m + 10."""
+        return self.settings.max_steps or 4 * self.m + 10
+
+    def _numpy_inputs(self, y: torch.Tensor, b: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(points, bounds, per-point KKT tolerance) as float64 arrays for a compiled kernel."""
+        yn = np.ascontiguousarray(y.detach().numpy(), dtype=np.float64)
+        bn = np.ascontiguousarray(b.detach().numpy(), dtype=np.float64)
+        return yn, bn, self.settings.tol * (1.0 + np.abs(yn).max(-1, initial=0.0))
+
+    def _certify(self, x: np.ndarray, ok: np.ndarray, y: np.ndarray, b: np.ndarray, tol: np.ndarray) -> None:
+        """In place: ``ok`` also requires ``A x <= b + tol`` (the certificate's primal half, from x itself),
+        and every uncertified row of x goes back to its point."""
+        ok &= (x @ self.A.T - b).max(-1, initial=-np.inf) <= tol
+        x[~ok] = y[~ok]
 
     def _solve_torch(self, y: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The batched torch programme (steps 1-4 of the module docstring), on any device."""
