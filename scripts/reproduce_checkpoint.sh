@@ -14,7 +14,7 @@
 # The shipped go2_walk, go2_walk_small and go2_walk_policy come out bit-identical at commit 9741904
 # (before the privileged demonstrator and the paper's friction semantics); later commits collect the
 # new demonstrator's data, on which `default` trains a prior that walks with other numbers (walk E_v
-# 22.4 %, 107.6 J/m). `finetuned` collects its randomized replay data with the demonstrator's
+# 22.4 %, 107.6 J/m on the data of 01e222f). `finetuned` collects its randomized replay data with the demonstrator's
 # privileged inputs hidden (--privileged 0: with them the finetuning collapses in its second
 # iteration, docs/neural-rewards-and-finetuning.md, Limits) and finetunes with the slower, anchored
 # update that keeps improving at 1M env steps (lr 3e-5, an EMA of the weights, a 100,000-window replay

@@ -17,6 +17,7 @@ from dmpc.robots.go2.demonstrator import (
     leg_jacobian,
     level_rotation,
     run_episode,
+    unprivileged,
 )
 from dmpc.robots.go2.env import Go2Env, Go2VecEnv
 
@@ -196,3 +197,39 @@ def test_the_shipped_action_rate_limit_admits_the_demonstrators_gait() -> None:
     steps = np.abs(np.diff(np.array(actions), axis=0))
     assert (steps > delta).mean() <= 0.01  # at most 1 % of joint-steps clipped
     assert (steps > 0.2).mean() >= 0.2  # the gait itself moves faster than the old limit allowed
+
+
+def _backward_dr_episode(seed: int) -> tuple[Go2Env, Demonstrator, np.ndarray, dict]:
+    """The DR episode of benchmarks/bench_demonstrator.py's backward row (its seed and gait draw)."""
+    env = Go2Env(randomization={"enabled": True}, episode_length_s=20.0)
+    demo = Demonstrator(env.config)
+    obs, info = env.reset(seed=seed, options={"command": (-0.8, 0.0, 0.0)})
+    rng = np.random.default_rng(seed)
+    demo.reset(seed, **Demonstrator.sample_params(rng) | {"base_height": float(rng.uniform(0.18, 0.30))})
+    return env, demo, obs, info
+
+
+def test_the_start_waits_until_a_front_heavy_robot_stands_on_four_feet() -> None:
+    """Seed 3005 of the backward row: CoM 0.18 m forward, the drop lands on the front feet. The trot
+    clock starts only once all four touch and the trunk is level (or at the 0.5 s cap), and the robot
+    walks on; it fell at step 15 when the trot began after a fixed 0.06 s."""
+    env, demo, obs, info = _backward_dr_episode(3005)
+    assert env.params.com_offset[0] > 0.15
+    ended = None
+    for step in range(150):
+        action = demo.act(obs, info)
+        if ended is None and not demo.starting:  # ended on what this info showed
+            ended = step
+            assert step >= 25 or info["foot_contact"].all()  # 25 steps = the 0.5 s cap
+        obs, _, terminated, _, info = env.step(action)
+        assert not terminated, step
+    assert ended is not None and ended > 3  # longer than the fixed 0.06 s (3 steps)
+
+
+def test_without_privileged_contacts_the_start_is_the_fixed_drop() -> None:
+    env, demo, obs, info = _backward_dr_episode(3005)
+    starting = []
+    for _ in range(6):
+        obs, *_, info = env.step(demo.act(obs, unprivileged(info)))
+        starting.append(demo.starting)
+    assert starting == [True, True, True, False, False, False]  # 0.06 s at 50 Hz, then the trot

@@ -22,9 +22,9 @@ How it walks
   thigh touches the ground), footholds shift back, and the swing height is capped so the leg keeps
   ``min_leg`` m of length (else the calf hits its joint limit).
 * The height and the command are ramped (0.25 m/s; 2 m/s^2, 4 rad/s^2) so a fresh episode first
-  settles to its height, then accelerates; the first 0.06 s after reset all four legs are in stance,
-  and the command waits (trotting in place) until the trunk is level and still, at most 0.3 s -- a
-  randomized initial pose drops the robot onto uneven legs.
+  settles to its height, then accelerates; for at least 0.06 s after reset all four legs are in
+  stance (longer with privileged contacts, below), and the command waits (trotting in place) until the
+  trunk is level and still, at most 0.3 s -- a randomized initial pose drops the robot onto uneven legs.
 
 Privileged inputs (a teacher may know what the env randomized)
 --------------------------------------------------------------
@@ -38,9 +38,13 @@ Privileged inputs (a teacher may know what the env randomized)
   torque is divided by it, so the PD delivers what was meant).
 * ``info["state"]``: attitude, angular velocity and joint angles now, not the latency-delayed
   observation.
-* ``info["foot_contact"]``: the wrench is split only over stance feet that have touched down, and a
-  stance foot that has not touched down yet (a late touchdown, a leg left short by the randomized
-  initial pose) reaches further down at 0.4 m/s, up to 8 cm (the extension fades once it has touched).
+* ``info["foot_contact"]``: the wrench is split only over stance feet that have touched down (from
+  reset on: a foot still in the air after the drop carries no share), and a stance foot that has not
+  touched down yet (a late touchdown, a leg left short by the randomized initial pose) reaches further
+  down at 0.4 m/s, up to 8 cm (the extension fades once it has touched). The four-leg start lasts until
+  all four feet touch and the trunk is level and still (at least 0.06 s, at most 0.5 s): a robot whose
+  CoM the episode shifted far forward or back lands on one pair of feet, and a trot started then tips
+  it over.
 
 Without those keys (a plain gymnasium info, or :func:`unprivileged` of one) it drives the nominal
 robot from the observation.
@@ -115,6 +119,8 @@ class Gains:
     search_max: float = 0.08  # m
     search_decay: float = 0.2  # m/s, the extension fades once the foot has touched
     start_stance_s: float = 0.06  # s on all four legs after reset before the trot clock starts (the drop)
+    start_settle_s: float = 0.5  # s, longest the four-leg start waits (privileged contacts) for all feet down and a
+    # level, still trunk: a front- or rear-heavy robot lands on two feet and tips if the trot starts then
     start_hold_s: float = 0.3  # s, longest the command waits at zero after reset (trotting in place) for a level,
     # still trunk: a randomized initial pose drops the robot onto uneven legs
 
@@ -328,6 +334,7 @@ class Demonstrator:
         self._phase = 0.0
         self._t = 0.0
         self._holding = True
+        self._starting = True
         self._started = False
         self._in_stance = np.ones(4, dtype=bool)
         self._foot = np.zeros((4, 2))  # stance foot targets (trunk frame, relative to the trunk origin)
@@ -341,8 +348,13 @@ class Demonstrator:
         self.plant: Plant | None = None  # read from the first info of the episode
         self._h_goal = self.params.base_height
         self._search = np.zeros(4)  # m, ground-search extension per leg
-        self._touched = np.ones(4, dtype=bool)  # stance feet that touched the ground since their stance began
+        self._touched = np.zeros(4, dtype=bool)  # stance feet that touched the ground since their stance began
         return self.params
+
+    @property
+    def starting(self) -> bool:
+        """Whether the episode's four-leg start is still on (the trot clock has not begun)."""
+        return self._starting
 
     @staticmethod
     def sample_params(rng: np.random.Generator) -> dict[str, float]:
@@ -385,9 +397,12 @@ class Demonstrator:
             self._h_ref = float(np.clip(height, *RANGES["base_height"]))
         self._h_ref += float(np.clip(self._h_goal - self._h_ref, -g.height_ramp * dt, g.height_ramp * dt))
         rate = np.asarray(g.command_ramp) * dt * (1.0 if abs(self._h_goal - self._h_ref) < 0.01 else 0.25)
+        level = float(gravity[2]) < -0.99 and float(np.linalg.norm(w_lvl[:2])) < 0.5  # tilt < 8 deg, still
+        if self._starting:  # four legs down until the drop has settled (all feet touching, trunk level)
+            settled = "foot_contact" not in info or (bool(np.all(info["foot_contact"])) and level)
+            self._starting = self._t < g.start_stance_s or (self._t < g.start_settle_s and not settled)
         if self._holding:  # released for good once the trunk is level and still (or at start_hold_s)
-            level = float(gravity[2]) < -0.99 and float(np.linalg.norm(w_lvl[:2])) < 0.5  # tilt < 8 deg, still
-            steady = level and self._t >= g.start_stance_s
+            steady = level and not self._starting
             self._holding = self._t < g.start_hold_s and not steady
             if self._holding:
                 rate = rate * 0.0
@@ -423,7 +438,7 @@ class Demonstrator:
             self._foot = nominal.copy()
             self._started = True
 
-        starting = self._t < g.start_stance_s
+        starting = self._starting
         self._t += dt
         if not starting:
             self._phase = (self._phase + freq * dt) % 1.0
