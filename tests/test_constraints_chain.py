@@ -375,6 +375,30 @@ def test_compiled_kernels_cache_outside_the_package(tmp_path: Path, monkeypatch:
     assert not list(Path(chain_kernel.__file__).parent.glob("__pycache__/*.nbi"))
 
 
+def test_an_unwritable_cache_folder_means_no_cache_not_one_beside_the_sources(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """numba falls back to a __pycache__ beside a kernel's source when its cache folder cannot be made (in an
+    editable install: inside the checkout); dmpc compiles uncached instead, and says so once."""
+    import importlib.util
+
+    import numba
+
+    monkeypatch.setattr(numba.config, "CACHE_DIR", numba.config.CACHE_DIR)  # restored after the test
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")  # a folder below a file cannot be made, not even by root
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(blocker / "numba"))
+    src = tmp_path / "tiny_kernel.py"
+    src.write_text("from dmpc.constraints.jit import njit\n\n\n@njit\ndef add(a, b):\n    return a + b\n")
+    spec = importlib.util.spec_from_file_location("tiny_kernel", src)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.add(1, 2) == 3
+    assert not list(tmp_path.rglob("*.nbi")) and not list(tmp_path.rglob("*.nbc"))
+    assert capsys.readouterr().err.count("cannot cache compiled projections") == 1
+
+
 def test_without_numba_the_torch_programmes_project_and_say_so_once(monkeypatch: pytest.MonkeyPatch,
                                                                    capsys: pytest.CaptureFixture[str]) -> None:
     """A broken install (numba missing): one line on stderr, and every projection still exact on the torch path."""

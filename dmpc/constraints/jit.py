@@ -4,8 +4,9 @@ A kernel module (:mod:`dmpc.constraints.chain_kernel`, :mod:`dmpc.constraints.po
 is plain Python loops decorated with :func:`njit`; a solver asks :func:`kernel` for its function on
 its first CPU call, so numba (~0.3 s to import) is loaded only by processes that project onto such
 a set. Compiled code is cached under ``$NUMBA_CACHE_DIR`` (default ``$XDG_CACHE_HOME/dmpc/numba``,
-i.e. ``~/.cache/dmpc/numba``), never beside the sources: a fresh process loads a kernel in
-milliseconds instead of compiling it again (~1-3 s). Without numba (a broken install) :func:`kernel`
+i.e. ``~/.cache/dmpc/numba``), never beside the sources (where that folder cannot be written, kernels
+are not cached, said once): a fresh process loads a kernel in milliseconds instead of compiling it
+again (~1-3 s). Without numba (a broken install) :func:`kernel`
 says so once and returns None, and the solvers run their torch programmes, as they do on other devices.
 """
 
@@ -15,6 +16,7 @@ import functools
 import importlib
 import os
 import sys
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -27,14 +29,31 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dmpc" / "numba"
 
 
+@functools.cache
+def cache_usable(path: Path) -> bool:
+    """Whether compiled kernels can be cached under ``path`` (it can be made and written to); said once if not."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+        return True
+    except OSError as e:
+        print(f"dmpc: cannot cache compiled projections in {path} ({e.strerror or e}); they compile in every "
+              "process (set NUMBA_CACHE_DIR to a writable folder)", file=sys.stderr)
+        return False
+
+
 def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
     """``numba.njit(cache=True, nogil=True, error_model="numpy")(fn)``: compiled on its first call, cached
-    outside the package; a division by zero gives inf or NaN (as in torch) instead of raising."""
+    outside the package; a division by zero gives inf or NaN (as in torch) instead of raising.
+
+    Where the cache folder cannot be written, the kernel is not cached at all (numba would otherwise fall
+    back to a ``__pycache__`` beside the sources, which in an editable install is inside the checkout)."""
     os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_dir()))
     import numba
 
     numba.config.CACHE_DIR = str(cache_dir())  # also when numba was imported before us
-    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    return numba.njit(cache=cache_usable(cache_dir()), nogil=True, error_model="numpy")(fn)
 
 
 @functools.cache
