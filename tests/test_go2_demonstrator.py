@@ -12,6 +12,7 @@ from dmpc.robots.go2.demonstrator import (
     LEGS_COM,
     BatchedDemonstrator,
     Demonstrator,
+    Gains,
     leg_fk,
     leg_ik,
     leg_jacobian,
@@ -199,11 +200,13 @@ def test_the_shipped_action_rate_limit_admits_the_demonstrators_gait() -> None:
     assert (steps > 0.2).mean() >= 0.2  # the gait itself moves faster than the old limit allowed
 
 
-def _backward_dr_episode(seed: int) -> tuple[Go2Env, Demonstrator, np.ndarray, dict]:
-    """The DR episode of benchmarks/bench_demonstrator.py's backward row (its seed and gait draw)."""
+def _bench_dr_episode(
+    seed: int, command: tuple[float, float, float] = (-0.8, 0.0, 0.0), gains: Gains | None = None
+) -> tuple[Go2Env, Demonstrator, np.ndarray, dict]:
+    """A DR episode of benchmarks/bench_demonstrator.py's commands table (its seed and gait draw)."""
     env = Go2Env(randomization={"enabled": True}, episode_length_s=20.0)
-    demo = Demonstrator(env.config)
-    obs, info = env.reset(seed=seed, options={"command": (-0.8, 0.0, 0.0)})
+    demo = Demonstrator(env.config, gains)
+    obs, info = env.reset(seed=seed, options={"command": command})
     rng = np.random.default_rng(seed)
     demo.reset(seed, **Demonstrator.sample_params(rng) | {"base_height": float(rng.uniform(0.18, 0.30))})
     return env, demo, obs, info
@@ -213,7 +216,7 @@ def test_the_start_waits_until_a_front_heavy_robot_stands_on_four_feet() -> None
     """Seed 3005 of the backward row: CoM 0.18 m forward, the drop lands on the front feet. The trot
     clock starts only once all four touch and the trunk is level (or at the 0.5 s cap), and the robot
     walks on; it fell at step 15 when the trot began after a fixed 0.06 s."""
-    env, demo, obs, info = _backward_dr_episode(3005)
+    env, demo, obs, info = _bench_dr_episode(3005)
     assert env.params.com_offset[0] > 0.15
     ended = None
     for step in range(150):
@@ -227,9 +230,25 @@ def test_the_start_waits_until_a_front_heavy_robot_stands_on_four_feet() -> None
 
 
 def test_without_privileged_contacts_the_start_is_the_fixed_drop() -> None:
-    env, demo, obs, info = _backward_dr_episode(3005)
+    env, demo, obs, info = _bench_dr_episode(3005)
     starting = []
     for _ in range(6):
         obs, *_, info = env.step(demo.act(obs, unprivileged(info)))
         starting.append(demo.starting)
     assert starting == [True, True, True, False, False, False]  # 0.06 s at 50 Hz, then the trot
+
+
+@pytest.mark.parametrize("hip_reach", [True, False])
+def test_a_low_rear_hip_limits_its_feet_reach(hip_reach: bool) -> None:
+    """Seed 50084 of the 0.5 m/s row with --seed 50000: CoM 0.15 m forward, +2.9 kg, friction 0.6. The
+    trunk sags and pitches up, and a rear foot placed as far forward as the reference height allows
+    folds its knee onto the ground (a strict fall at step 354 with the reach from h_ref); with each swing
+    foot's reach capped by its hip's measured height it walks on."""
+    env, demo, obs, info = _bench_dr_episode(50084, (0.5, 0.0, 0.0), Gains(hip_reach=hip_reach))
+    fell = None
+    for step in range(450):
+        obs, _, terminated, _, info = env.step(demo.act(obs, info))
+        if terminated:
+            fell = step
+            break
+    assert (fell is None) == hip_reach, fell

@@ -19,8 +19,9 @@ How it walks
   as ``q_target = q_des + (tau_ff + kd qdot_des) / kp``. A slow integrator on the height error
   removes the remaining sag.
 * Crouched legs hit their limits first: the forward reach is capped by base height (else the knee /
-  thigh touches the ground), footholds shift back, and the swing height is capped so the leg keeps
-  ``min_leg`` m of length (else the calf hits its joint limit).
+  thigh touches the ground; with the privileged keys below, a swing foot's also by its hip's measured
+  height, which a sagging or pitched trunk lowers), footholds shift back, and the swing height is capped so
+  the leg keeps ``min_leg`` m of length (else the calf hits its joint limit).
 * The height and the command are ramped (0.25 m/s; 2 m/s^2, 4 rad/s^2) so a fresh episode first
   settles to its height, then accelerates; for at least 0.06 s after reset all four legs are in
   stance (longer with privileged contacts, below), and the command waits (trotting in place) until the
@@ -113,6 +114,7 @@ class Gains:
     com_footholds: float = 1.0  # fraction of the whole-body CoM shift the nominal footholds follow
     com_wrench: bool = True  # moments of the force split about the true CoM (else the trunk origin)
     reach_allow: float = 0.06  # m of forward reach kept free beyond a forward CoM shift (raises the height)
+    hip_reach: bool = True  # (privileged) a swing foot's forward reach also capped by its hip's measured height
     friction_safety: float = 0.7  # |f_xy| <= min(friction_ratio, friction_safety * mu) * f_z
     strength_comp: bool = True  # divide the feedforward torque by the episode's motor strength
     search_rate: float = 0.4  # m/s, a stance foot without ground contact extends downwards at this rate
@@ -481,7 +483,11 @@ class Demonstrator:
         self._h_int = float(np.clip(self._h_int + g.height_ki * (h_ref - height) * dt, -g.height_int_max,
                                     g.height_int_max))
         z -= self._h_int
-        xy[:, 0] = np.clip(xy[:, 0], C.HIP_OFFSETS[:, 0] - 0.2, C.HIP_OFFSETS[:, 0] + x_max)
+        reach = np.full(4, x_max)
+        if g.hip_reach and "foot_contact" in info:  # a swing foot lands no farther forward than its hip's height allows
+            hip_h = height + C.HIP_OFFSETS @ rot[2]  # a low hip (pitched trunk, sag) folds its knee lower
+            reach = np.where(stance, reach, np.minimum(reach, np.interp(hip_h, KNEE_H, KNEE_XMAX) - g.reach_margin))
+        xy[:, 0] = np.clip(xy[:, 0], C.HIP_OFFSETS[:, 0] - 0.2, C.HIP_OFFSETS[:, 0] + reach)
         xy[:, 1] = np.clip(xy[:, 1], nominal[:, 1] - 0.1, nominal[:, 1] + 0.1)
         q_des = leg_ik(np.concatenate([xy, z[:, None]], axis=1) - C.HIP_OFFSETS)
 
