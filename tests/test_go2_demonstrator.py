@@ -212,6 +212,15 @@ def _bench_dr_episode(
     return env, demo, obs, info
 
 
+def _first_fall(env: Go2Env, demo: Demonstrator, obs: np.ndarray, info: dict, steps: int) -> int | None:
+    """The step of the episode's first (strict) fall within ``steps``, or None."""
+    for step in range(steps):
+        obs, _, terminated, _, info = env.step(demo.act(obs, info))
+        if terminated:
+            return step
+    return None
+
+
 def test_the_start_waits_until_a_front_heavy_robot_stands_on_four_feet() -> None:
     """Seed 3005 of the backward row: CoM 0.18 m forward, the drop lands on the front feet. The trot
     clock starts only once all four touch and the trunk is level (or at the 0.5 s cap), and the robot
@@ -245,10 +254,16 @@ def test_a_low_rear_hip_limits_its_feet_reach(hip_reach: bool) -> None:
     folds its knee onto the ground (a strict fall at step 354 with the reach from h_ref); with each swing
     foot's reach capped by its hip's measured height it walks on."""
     env, demo, obs, info = _bench_dr_episode(50084, (0.5, 0.0, 0.0), Gains(hip_reach=hip_reach))
-    fell = None
-    for step in range(450):
-        obs, _, terminated, _, info = env.step(demo.act(obs, info))
-        if terminated:
-            fell = step
-            break
+    fell = _first_fall(env, demo, obs, info, 450)
     assert (fell is None) == hip_reach, fell
+
+
+@pytest.mark.parametrize("rear_min_height", [0.23, 0.0])
+def test_a_rear_heavy_robot_does_not_trot_crouched(rear_min_height: float) -> None:
+    """Seed 72 of the 0.5 m/s row: CoM 0.2 m back, base height 0.186 m drawn. Crouched, with the footholds
+    shifted back under the CoM, the front legs fold and the head hits the ground (step 67); with the base
+    height raised to 0.23 m it walks on."""
+    env, demo, obs, info = _bench_dr_episode(72, (0.5, 0.0, 0.0), Gains(rear_min_height=rear_min_height))
+    assert env.params.com_offset[0] < -0.15 and demo.params.base_height < 0.19
+    fell = _first_fall(env, demo, obs, info, 150)
+    assert (fell is None) == (rear_min_height > 0), fell

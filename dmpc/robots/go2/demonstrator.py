@@ -34,9 +34,10 @@ Privileged inputs (a teacher may know what the env randomized)
 * ``info["domain"]`` -> :class:`Plant` (once per episode): the total mass (weight feedforward), the
   whole-body centre of mass (the wrench is split about it, and the nominal footholds move with its
   horizontal shift so the trot's support lines pass under it; a forward shift also raises the base
-  height until the knees clear the ground), the contact friction (horizontal foot forces are clipped
-  to ``min(0.6, 0.7 mu)`` of the normal force) and the per-joint motor strength (the feedforward
-  torque is divided by it, so the PD delivers what was meant).
+  height until the knees clear the ground, and one of more than 5 cm back raises it to at least
+  0.23 m), the contact friction (horizontal foot forces are clipped to ``min(0.6, 0.7 mu)`` of the
+  normal force) and the per-joint motor strength (the feedforward torque is divided by it, so the PD
+  delivers what was meant).
 * ``info["state"]``: attitude, angular velocity and joint angles now, not the latency-delayed
   observation.
 * ``info["foot_contact"]``: the wrench is split only over stance feet that have touched down (from
@@ -114,6 +115,8 @@ class Gains:
     com_footholds: float = 1.0  # fraction of the whole-body CoM shift the nominal footholds follow
     com_wrench: bool = True  # moments of the force split about the true CoM (else the trunk origin)
     reach_allow: float = 0.06  # m of forward reach kept free beyond a forward CoM shift (raises the height)
+    rear_shift: float = 0.05  # m, a whole-body CoM this far behind the nominal one ...
+    rear_min_height: float = 0.23  # m ... raises a lower base height to this (a crouched, rear-heavy trot dives)
     hip_reach: bool = True  # (privileged) a swing foot's forward reach also capped by its hip's measured height
     friction_safety: float = 0.7  # |f_xy| <= min(friction_ratio, friction_safety * mu) * f_z
     strength_comp: bool = True  # divide the feedforward torque by the episode's motor strength
@@ -387,6 +390,9 @@ class Demonstrator:
             if fwd > 0:  # footholds ahead of the hips need a taller stance (else the knees touch the ground)
                 need = float(np.interp(fwd + g.reach_allow, KNEE_XMAX, KNEE_H))
                 self._h_goal = max(p.base_height, min(need, RANGES["base_height"][1]))
+            back = max(0.0, -(self.plant.com[0] - NOMINAL_COM[0]))
+            if back > g.rear_shift:  # crouched with the footholds shifted back, the front legs fold and the head hits
+                self._h_goal = max(self._h_goal, g.rear_min_height)
         plant = self.plant
         com = g.com_footholds * (np.asarray(plant.com) - NOMINAL_COM)  # foothold shift: the CoM's, trunk frame
         rot = level_rotation(gravity)  # trunk -> level frame
