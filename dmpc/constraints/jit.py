@@ -49,11 +49,12 @@ def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
 
     Where the cache folder cannot be written, the kernel is not cached at all (numba would otherwise fall
     back to a ``__pycache__`` beside the sources, which in an editable install is inside the checkout)."""
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_dir()))
+    path = cache_dir()
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(path))
     import numba
 
-    numba.config.CACHE_DIR = str(cache_dir())  # also when numba was imported before us
-    return numba.njit(cache=cache_usable(cache_dir()), nogil=True, error_model="numpy")(fn)
+    numba.config.CACHE_DIR = str(path)  # also when numba was imported before us
+    return numba.njit(cache=cache_usable(path), nogil=True, error_model="numpy")(fn)
 
 
 @functools.cache

@@ -340,7 +340,7 @@ class Demonstrator:
         self._t = 0.0
         self._holding = True
         self._starting = True
-        self._started = False
+        self._initialized = False
         self._in_stance = np.ones(4, dtype=bool)
         self._foot = np.zeros((4, 2))  # stance foot targets (trunk frame, relative to the trunk origin)
         self._lift = np.zeros((4, 2))  # swing start positions
@@ -380,18 +380,19 @@ class Demonstrator:
         cfg, p, g = self.config, self.params, self.gains
         dt = cfg.control_dt
         obs = np.asarray(obs, dtype=np.float64)
+        contacts = "foot_contact" in info  # privileged foot contacts (the start, the ground search, the reach cap)
         omega_b, gravity, cmd, q = obs[0:3], obs[3:6], check_command(obs[6:9]), obs[9:21]
         if g.undelayed and "state" in info:  # privileged: the state now, not the latency-delayed observation
             state = np.asarray(info["state"], dtype=np.float64)
             omega_b, gravity, q = state[3:6], state[6:9], state[12:24]
         if self.plant is None:
             self.plant = Plant.from_domain(info.get("domain"))
-            fwd = max(0.0, g.com_footholds * (self.plant.com[0] - NOMINAL_COM[0]))
+            shift = self.plant.com[0] - NOMINAL_COM[0]  # m, the whole-body CoM ahead of the nominal one
+            fwd = max(0.0, g.com_footholds * shift)
             if fwd > 0:  # footholds ahead of the hips need a taller stance (else the knees touch the ground)
                 need = float(np.interp(fwd + g.reach_allow, KNEE_XMAX, KNEE_H))
                 self._h_goal = max(p.base_height, min(need, RANGES["base_height"][1]))
-            back = max(0.0, -(self.plant.com[0] - NOMINAL_COM[0]))
-            if back > g.rear_shift:  # crouched with the footholds shifted back, the front legs fold and the head hits
+            if -shift > g.rear_shift:  # crouched with the footholds shifted back, the front legs fold and the head hits
                 self._h_goal = max(self._h_goal, g.rear_min_height)
         plant = self.plant
         com = g.com_footholds * (np.asarray(plant.com) - NOMINAL_COM)  # foothold shift: the CoM's, trunk frame
@@ -401,13 +402,13 @@ class Demonstrator:
         height = float(info["base_height"])
 
         # reference ramps: first settle to the height, then accelerate
-        if not self._started:
+        if not self._initialized:
             self._h_ref = float(np.clip(height, *RANGES["base_height"]))
         self._h_ref += float(np.clip(self._h_goal - self._h_ref, -g.height_ramp * dt, g.height_ramp * dt))
         rate = np.asarray(g.command_ramp) * dt * (1.0 if abs(self._h_goal - self._h_ref) < 0.01 else 0.25)
         level = float(gravity[2]) < -0.99 and float(np.linalg.norm(w_lvl[:2])) < 0.5  # tilt < 8 deg, still
         if self._starting:  # four legs down until the drop has settled (all feet touching, trunk level)
-            settled = "foot_contact" not in info or (bool(np.all(info["foot_contact"])) and level)
+            settled = not contacts or (bool(np.all(info["foot_contact"])) and level)
             self._starting = self._t < g.start_stance_s or (self._t < g.start_settle_s and not settled)
         if self._holding:  # released for good once the trunk is level and still (or at start_hold_s)
             steady = level and not self._starting
@@ -442,9 +443,9 @@ class Demonstrator:
             """Velocity of trunk-fixed points xy (n, 2) under the sweep twist."""
             return v_sweep[None, :] + yaw_sweep * np.stack([-xy[:, 1], xy[:, 0]], axis=1)
 
-        if not self._started:
+        if not self._initialized:
             self._foot = nominal.copy()
-            self._started = True
+            self._initialized = True
 
         starting = self._starting
         self._t += dt
@@ -479,7 +480,7 @@ class Demonstrator:
 
         # ground search (privileged contacts): a stance foot that has not touched down yet -- a late touchdown,
         # a leg left short by the initial pose -- reaches further down; the extension fades once it has touched
-        contact = np.asarray(info["foot_contact"], dtype=bool) if "foot_contact" in info else stance
+        contact = np.asarray(info["foot_contact"], dtype=bool) if contacts else stance
         self._touched = stance & (contact | self._touched)
         self._search = np.where(stance & ~self._touched, np.minimum(self._search + g.search_rate * dt, g.search_max),
                                 np.maximum(self._search - g.search_decay * dt, 0.0))
@@ -490,7 +491,7 @@ class Demonstrator:
                                     g.height_int_max))
         z -= self._h_int
         reach = np.full(4, x_max)
-        if g.hip_reach and "foot_contact" in info:  # a swing foot lands no farther forward than its hip's height allows
+        if g.hip_reach and contacts:  # a swing foot lands no farther forward than its hip's height allows
             hip_h = height + C.HIP_OFFSETS @ rot[2]  # a low hip (pitched trunk, sag) folds its knee lower
             reach = np.where(stance, reach, np.minimum(reach, np.interp(hip_h, KNEE_H, KNEE_XMAX) - g.reach_margin))
         xy[:, 0] = np.clip(xy[:, 0], C.HIP_OFFSETS[:, 0] - 0.2, C.HIP_OFFSETS[:, 0] + reach)
