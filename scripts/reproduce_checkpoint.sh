@@ -11,6 +11,9 @@
 #                                                #   ~1M-env-step run, ~70 min)
 #   bash scripts/reproduce_checkpoint.sh policy      # dmpc/assets/go2_walk_policy: the Diffusion Policy baseline
 #                                                #   (Table I's first column) on the same demonstrations
+#   bash scripts/reproduce_checkpoint.sh dr      # dmpc/assets/go2_walk_dr: the prior pretrained on randomized
+#                                                #   data (1,000 episodes of 20 s, half under the paper's DR,
+#                                                #   ~5 min collection, ~12 min training on 2 CPU cores)
 # The shipped go2_walk, go2_walk_small and go2_walk_policy come out bit-identical at commit 9741904
 # (before the privileged demonstrator and the paper's friction semantics); later commits collect the
 # new demonstrator's data, on which `default` trains a prior that walks with other numbers (walk E_v
@@ -20,6 +23,10 @@
 # update that keeps improving at 1M env steps (lr 3e-5, an EMA of the weights, a 100,000-window replay
 # buffer); with ITERATIONS=214 these are the settings the shipped go2_walk_finetuned was made with
 # (docs/neural-rewards-and-finetuning.md, "Finetuning at scale").
+# `dr` collects with the demonstrator's privileged inputs hidden (--privileged 0): a prior trained on
+# what the privileged teacher did under randomization (actions that depend on the episode's hidden
+# mass, CoM and friction) does not walk (docs/neural-rewards-and-finetuning.md, "Pretraining under
+# domain randomization").
 # Pass STEPS=... to train longer. A killed run continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -29,7 +36,8 @@ case "$VARIANT" in
   small) NAME=go2_walk_small; WIDTH=64; STEPS=${STEPS:-8000}; VAL_EVERY=4000 ;;
   finetuned) NAME=go2_walk_finetuned ;;
   policy) NAME=go2_walk_policy; STEPS=${STEPS:-8000} ;;
-  *) echo "usage: $0 [default|small|finetuned|policy]" >&2; exit 2 ;;
+  dr) NAME=go2_walk_dr; WIDTH=128; STEPS=${STEPS:-12000}; VAL_EVERY=3000 ;;
+  *) echo "usage: $0 [default|small|finetuned|policy|dr]" >&2; exit 2 ;;
 esac
 if [ "$VARIANT" = finetuned ]; then
   # randomized demonstrations for the replay mix, then reward-weighted finetuning of go2_walk
@@ -56,8 +64,14 @@ if [ "$VARIANT" = policy ]; then
 fi
 RESUME=""
 [ -f "runs/train/$NAME/train_state.safetensors" ] && RESUME="--resume"   # continue a killed run
-dmpc collect --out data/go2.h5 --episodes 240 --seconds 20 --workers 2 --seed 0 --resume
-dmpc train --dataset data/go2.h5 --out "runs/train/$NAME" --steps "$STEPS" --batch-size 128 \
+DATA=data/go2.h5
+if [ "$VARIANT" = dr ]; then
+  DATA=data/go2_dr_pre.h5
+  dmpc collect --out "$DATA" --episodes 1000 --seconds 20 --workers 2 --seed 11 --randomize 0.5 --privileged 0 --resume
+else
+  dmpc collect --out "$DATA" --episodes 240 --seconds 20 --workers 2 --seed 0 --resume
+fi
+dmpc train --dataset "$DATA" --out "runs/train/$NAME" --steps "$STEPS" --batch-size 128 \
   --model transformer --model-kwargs "{\"width\": $WIDTH, \"depth\": 3}" --warmup-steps 500 \
   --save-every 1000 --val-every "$VAL_EVERY" --val-max-windows 1024 --log-every 200 $RESUME
 mkdir -p "dmpc/assets/$NAME"
