@@ -73,6 +73,8 @@ def test_layout_matches_info_state(robot: str) -> None:
     np.testing.assert_allclose(obs[33:45], state[layout.slice("prev_action")], atol=1e-6)
     np.testing.assert_allclose(state[layout.slice("prev_action")], info["action"])
     np.testing.assert_allclose(state[layout.slice("base_lin_vel")], info["base_lin_vel"])
+    if "observed_state" in info:  # what a planner conditions on: without latency, the state itself
+        np.testing.assert_array_equal(info["observed_state"], state)
 
 
 @pytest.mark.parametrize("robot", ROBOTS)
@@ -211,6 +213,14 @@ def test_latency_buffer_delays_observation() -> None:
         np.testing.assert_allclose(obs[6:9], info["state"][9:12])  # command is not delayed
         np.testing.assert_allclose(obs[33:45], info["state"][36:48], atol=1e-6)  # nor the previous action
         assert np.abs(obs[9:21] - info["state"][12:24]).max() > 1e-5  # and it really differs from now
+        # the planner's view: every measured block one control step late, command and previous action now
+        seen = info["observed_state"]
+        np.testing.assert_allclose(seen[:9], prev["state"][:9], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(seen[12:36], prev["state"][12:36], rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(seen[9:12], info["state"][9:12])
+        np.testing.assert_array_equal(seen[36:48], info["state"][36:48])
+        np.testing.assert_allclose(seen[3:9], obs[0:6], rtol=1e-5, atol=1e-5)  # the observation's blocks
+        np.testing.assert_allclose(seen[12:24], obs[9:21], atol=1e-6)
         prev = info
 
 
@@ -307,3 +317,28 @@ def test_gymnasium_registration() -> None:
     assert obs.shape == (45,)
     assert env.unwrapped.config.terrain == "slope"
     env.close()
+
+
+def test_a_planner_in_the_loop_sees_the_delayed_state() -> None:
+    """Under latency the closed loop hands a policy ``info["observed_state"]``, and records both views."""
+    from dmpc.apps.rollout import rollout
+
+    class Recorder:
+        def __init__(self) -> None:
+            self.given: list[np.ndarray] = []
+            self.rng = np.random.default_rng(0)
+
+        def reset(self, states: np.ndarray, observations: list, infos: list) -> None:
+            self.given.append(states.copy())
+
+        def act(self, states: np.ndarray, observations: list, infos: list) -> np.ndarray:
+            self.given.append(states.copy())
+            return self.rng.normal(0.0, 0.5, (len(states), 12))
+
+    env = Go2Env(latency_s=0.02)  # one control step late
+    policy = Recorder()
+    ep = rollout([env], policy, 6, seeds=[0], state_dim=48).episodes[0]
+    seen, true = np.stack(ep.seen), np.stack(ep.states)
+    np.testing.assert_array_equal(np.stack(policy.given)[1:, 0], seen[: len(policy.given) - 1])
+    np.testing.assert_allclose(seen[2:, 12:24], true[1:-1, 12:24], atol=1e-12)  # q one step late
+    assert np.abs(seen[2:, 12:24] - true[2:, 12:24]).max() > 1e-5

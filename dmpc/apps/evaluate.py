@@ -356,7 +356,7 @@ class _Run:
                 on_step(first + i, step, info)
             values = self.metrics.step(first + i, info)
             if self.q_cols:
-                self.q_sum += np.asarray(info.get("observed_state", info["state"]), dtype=np.float64)[self.q_cols]
+                self.q_sum += np.asarray(info["state"], dtype=np.float64)[self.q_cols]  # what the robot did
                 self.q_count += 1
             csv_rows.append([first + i, step, round((step + 1) * dt, 4), *values, int(bool(terminated))])
             alive[i] = alive[i] and not (terminated or truncated)
@@ -394,7 +394,7 @@ class _Run:
                 reward.set_weights(base_weights)
         self.falls += out.falls
         self.episodes += n
-        self.scores.executed_windows([ep.rows("seen", "actions") for ep in out.episodes], planner.layout, dt,
+        self.scores.executed_windows([ep.rows("states", "actions") for ep in out.episodes], planner.layout, dt,
                                      planner.horizon)
 
 
@@ -592,7 +592,8 @@ def render_video(task: Task, planner: Planner, path: Path, seconds: float = 10.0
     controller = MPCController.from_spec(planner.sampler, planner.layout, task.spec.planner, seed=task.spec.seed)
 
     def policy(obs: Any, info: dict[str, Any]) -> Any:
-        state = torch.as_tensor(np.asarray(info["state"])[None], dtype=torch.float32, device=planner.device)
+        seen = info.get("observed_state", info["state"])  # what the planner may see, as in the closed loop
+        state = torch.as_tensor(np.asarray(seen)[None], dtype=torch.float32, device=planner.device)
         if controller.tick == 0:
             controller.reset(state)
         return controller.act(state)[0].cpu().numpy()

@@ -13,8 +13,11 @@ The PD torque ``clip(strength * (kp (target - q) - kd qdot), +-limits)`` is reco
 substep, so the reported torque is exactly the applied one.
 
 ``info`` (privileged, undelayed, float64): ``state`` (48, the dmpc state vector of
-:func:`dmpc.robots.go2.constants.layout`), ``action`` (12, the clipped action applied in the step that
-produced this info, zeros after reset; equal to ``state``'s ``prev_action``), ``base_height`` (m above
+:func:`dmpc.robots.go2.constants.layout`), ``observed_state`` (48, the same vector as the delayed
+observation gives it: linear and angular velocity, gravity, q and qdot from ``latency_s`` ago, command
+and previous action now; what a planner conditions on, equal to ``state`` without latency), ``action``
+(12, the clipped action applied in the step that produced this info, zeros after reset; equal to
+``state``'s ``prev_action``), ``base_height`` (m above
 the ground under the trunk), ``base_pos`` (3, world), ``base_quat`` (4, w x y z), ``base_lin_vel``
 (3, body frame), ``base_ang_vel`` (3, body frame), ``joint_torque`` (12, N m, mean over the step's
 substeps), ``foot_pos`` (4x3, world), ``foot_contact`` (4 bool), ``mech_power`` (W, mean over the
@@ -242,7 +245,7 @@ class Go2Env(gymnasium.Env):
         self._torque = np.zeros(12)
         self._power = 0.0
         self._delay = 0
-        self._buf = np.zeros((1, 30))
+        self._buf = np.zeros((1, 33))
         self._buf_ptr = 0
         self._needs_reset = True
 
@@ -305,7 +308,7 @@ class Go2Env(gymnasium.Env):
         self._torque = np.zeros(12)
         self._power = 0.0
         self._delay = int(round(self.params.latency_s / cfg.sim_dt))
-        self._buf = np.zeros((self._delay + 1, 30))
+        self._buf = np.zeros((self._delay + 1, 33))
         self._write_proprio(self._buf[0])
         self._buf[1:] = self._buf[0]
         self._buf_ptr = 0
@@ -442,7 +445,8 @@ class Go2Env(gymnasium.Env):
         return _quat_to_mat(self.data.qpos[3:7])
 
     def _write_proprio(self, row: np.ndarray) -> None:
-        """Write (angular velocity, projected gravity, q, qdot) of the current state into ``row`` (30,)."""
+        """Write (angular velocity, projected gravity, q, qdot, body-frame linear velocity) of the current
+        state into ``row`` (33,)."""
         d = self.data
         w, x, y, z = d.qpos[3:7]
         row[0:3] = d.qvel[3:6]
@@ -451,6 +455,16 @@ class Go2Env(gymnasium.Env):
         row[5] = -(1.0 - 2.0 * (x * x + y * y))
         row[6:18] = d.qpos[7:19]
         row[18:30] = d.qvel[6:18]
+        row[30:33] = _quat_to_mat(d.qpos[3:7]).T @ d.qvel[0:3]
+
+    def _observed_state(self, state: np.ndarray) -> np.ndarray:
+        """(48,) the planner state as the delayed observation gives it: ``state`` (a copy) without latency;
+        else its linear and angular velocity, gravity, q and qdot from ``latency_s`` ago (the command
+        and the previous action are current, as in the observation)."""
+        if self._delay == 0:
+            return state.copy()
+        delayed = self._buf[(self._buf_ptr - self._delay) % self._buf.shape[0]]
+        return np.concatenate([delayed[30:33], delayed[0:6], self._command, delayed[6:30], self._prev_action])
 
     def _obs(self) -> np.ndarray:
         delayed = self._buf[(self._buf_ptr - self._delay) % self._buf.shape[0]]
@@ -508,6 +522,7 @@ class Go2Env(gymnasium.Env):
         upside = max(abs(roll), abs(pitch)) > C.BASE_CONTACT_MAX_ROLL
         info = {
             "state": state,
+            "observed_state": self._observed_state(state),
             "action": np.array(action, dtype=np.float64),
             "base_height": height,
             "base_pos": base,
