@@ -463,11 +463,15 @@ class Go2Env(gymnasium.Env):
         and the previous action are current, as in the observation)."""
         if self._delay == 0:
             return state.copy()
-        delayed = self._buf[(self._buf_ptr - self._delay) % self._buf.shape[0]]
+        delayed = self._delayed()
         return np.concatenate([delayed[30:33], delayed[0:6], self._command, delayed[6:30], self._prev_action])
 
+    def _delayed(self) -> np.ndarray:
+        """(33,) the proprioceptive row written ``latency_s`` ago (:meth:`_write_proprio`'s order)."""
+        return self._buf[(self._buf_ptr - self._delay) % self._buf.shape[0]]
+
     def _obs(self) -> np.ndarray:
-        delayed = self._buf[(self._buf_ptr - self._delay) % self._buf.shape[0]]
+        delayed = self._delayed()
         return np.concatenate(
             [delayed[0:3], delayed[3:6], self._command, delayed[6:18], delayed[18:30], self._prev_action]
         ).astype(np.float32)
