@@ -140,10 +140,10 @@ class BatchedADMM(MatrixSolver[_Const]):
     _warm: dict[tuple[str, int], _Warm] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
-        self.A = np.ascontiguousarray(self.A, dtype=np.float64)
+        self._set_matrix(self.A)
         self.eq = np.asarray(self.eq, dtype=bool)
-        if self.A.ndim != 2 or self.eq.shape != (self.A.shape[0],):
-            raise ValueError("A must be (m, n) and eq (m,)")
+        if self.eq.shape != (self.m,):
+            raise ValueError(f"eq must be (m,) = ({self.m},); got shape {self.eq.shape}")
         self.balls = tuple(self.balls)
         self.x_form = self.m > 2 * self.n  # tall A: iterate through x (2mn) rather than z (m^2)
         self.dense = np.count_nonzero(self.A) > 0.2 * self.A.size  # how the polish forms A^T W A

@@ -14,16 +14,17 @@ C = TypeVar("C")
 class MatrixSolver(Generic[C]):
     """A solver for a fixed (m, n) matrix ``A``; subclasses build their device constants in ``_build_const``."""
 
-    A: np.ndarray
+    A: np.ndarray  # (m, n) float64
+    m: int  # rows of A: one per constraint
+    n: int  # columns of A: the point's dimension
     _consts: dict[str, C]
 
-    @property
-    def m(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def n(self) -> int:
-        return self.A.shape[1]
+    def _set_matrix(self, A: np.ndarray) -> None:
+        """Store ``A`` as a contiguous float64 (m, n) array and its shape as ``m``, ``n``."""
+        self.A = np.ascontiguousarray(A, dtype=np.float64)
+        if self.A.ndim != 2:
+            raise ValueError(f"A must be (m, n); got shape {self.A.shape}")
+        self.m, self.n = self.A.shape
 
     def _const(self, device: torch.device) -> C:
         """The constants on ``device``, built on its first use."""

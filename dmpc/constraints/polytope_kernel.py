@@ -96,18 +96,8 @@ def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array
     for i in range(N):
         c, R, ti = center[i], radius[i], tol[i]
         x = x_out[i]
-        for j in range(n):
-            d[j] = y[i, j] - c[j]
-        for k in range(m):
-            acc = 0.0
-            for j in range(n):
-                acc += A[k, j] * d[j]
-            Ad[k] = acc
+        dn = _offset(y[i], c, A, d, Ad)
         # start where the ball alone would project y: z = c + R (y - c) / ||y - c|| (theta = 1 inside it)
-        dn = 0.0
-        for j in range(n):
-            dn += d[j] * d[j]
-        dn = np.sqrt(dn)
         theta, lo, hi = (R / dn if dn > R else 1.0), 0.0, 1.0
         tried_one = False  # theta = 1 evaluated (then hi = 1 is a measured bound, not the default)
         for k in range(m):
@@ -138,21 +128,7 @@ def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array
             # the exact theta on W: x(theta) - c = e + theta v, e = -A_W^T G_WW^-1 (A c - b)_W,
             # v = d - A_W^T G_WW^-1 (A d)_W
             _affine_piece(rz, Ad, theta, A, W, q, L, r, d, e, v)
-            a2, b2, c2 = 0.0, 0.0, -R * R
-            for j in range(n):
-                a2 += v[j] * v[j]
-                b2 += 2.0 * e[j] * v[j]
-                c2 += e[j] * e[j]
-            nxt = 0.5 * (lo + hi)
-            disc = b2 * b2 - 4.0 * a2 * c2
-            if a2 > 1e-300 and disc >= 0.0:
-                root = (-b2 + np.sqrt(disc)) / (2.0 * a2)
-                if lo < root < hi:
-                    nxt = root
-                elif root >= hi == 1.0 and not tried_one:
-                    nxt = 1.0  # the sphere lies beyond theta = 1 on this piece: try y itself
-            elif a2 <= 1e-300 and hi == 1.0 and not tried_one:
-                nxt = 1.0  # x does not move with theta on this piece
+            nxt = _sphere_theta(e, v, R, lo, hi, tried_one)
             if not hi - lo > 1e-15 * hi:
                 ok = False
                 break
@@ -166,6 +142,43 @@ def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array
         if not ok:
             x[:] = y[i]
         ok_out[i] = ok
+
+
+@njit
+def _offset(y: Array, c: Array, A: Array, d: Array, Ad: Array) -> float:
+    """Writes ``d = y - c`` (n,) and ``Ad = A d`` (m,); returns ``||d||``."""
+    n, m = y.shape[0], A.shape[0]
+    dn = 0.0
+    for j in range(n):
+        d[j] = y[j] - c[j]
+        dn += d[j] * d[j]
+    for k in range(m):
+        acc = 0.0
+        for j in range(n):
+            acc += A[k, j] * d[j]
+        Ad[k] = acc
+    return np.sqrt(dn)
+
+
+@njit
+def _sphere_theta(e: Array, v: Array, R: float, lo: float, hi: float, tried_one: bool) -> float:
+    """The next theta: the root of ``||e + theta v|| = R`` inside (lo, hi) when there is one, else 1 (when
+    theta = 1 is still untried and the sphere lies beyond it), else the bracket's midpoint."""
+    a2, b2, c2 = 0.0, 0.0, -R * R
+    for j in range(e.shape[0]):
+        a2 += v[j] * v[j]
+        b2 += 2.0 * e[j] * v[j]
+        c2 += e[j] * e[j]
+    disc = b2 * b2 - 4.0 * a2 * c2
+    if a2 > 1e-300 and disc >= 0.0:
+        root = (-b2 + np.sqrt(disc)) / (2.0 * a2)
+        if lo < root < hi:
+            return root
+        if root >= hi == 1.0 and not tried_one:
+            return 1.0  # the sphere lies beyond theta = 1 on this piece: try y itself
+    elif a2 <= 1e-300 and hi == 1.0 and not tried_one:
+        return 1.0  # x does not move with theta on this piece
+    return 0.5 * (lo + hi)
 
 
 @njit

@@ -96,9 +96,7 @@ class PolytopeQP(MatrixSolver[_Const]):
     """Projection onto ``{x : A x <= b}`` for batches of points sharing A (see the module docstring)."""
 
     def __init__(self, A: np.ndarray, settings: PolytopeSettings | None = None) -> None:
-        self.A = np.ascontiguousarray(A, dtype=np.float64)
-        if self.A.ndim != 2:
-            raise ValueError("A must be (m, n)")
+        self._set_matrix(A)
         self.settings = settings or PolytopeSettings()
         self.info = PolytopeInfo()
         self._consts: dict[str, _Const] = {}

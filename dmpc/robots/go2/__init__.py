@@ -21,19 +21,22 @@ GYM_ID = "dmpc/Go2-v0"
 ROBOT = RobotEntry(
     name="go2",
     description="Go2-class quadruped (12 joints, PD position control at 50 Hz) in MuJoCo",
+    # the simulator
     env="dmpc.robots.go2.env:Go2Env",
     vec_env="dmpc.robots.go2.env:Go2VecEnv",
     config="dmpc.robots.go2.config:Go2Config",
+    gym_id=GYM_ID,
+    # the per-step vector, what its fields mean, and the 45-D proprioception a policy reads
     layout="dmpc.robots.go2.constants:layout",
+    field_docs="dmpc.robots.go2.fields:FIELD_DOCS",
+    policy_obs=("base_ang_vel", "gravity", "command", "q", "qdot", "prev_action"),
+    # the apps: default prior, data recipe, reward-model labels, summary metrics, finetuning return, video
     checkpoint=ASSETS / "go2_walk",
     recipe="dmpc.robots.go2.recipe:Go2Recipe",
     reward_labels="dmpc.robots.go2.labels:reward_labels",
     metrics="dmpc.robots.go2.metrics:Go2Metrics",
     finetune_return="dmpc.robots.go2.returns:tracking_return",
     render="dmpc.robots.go2.render:render_episode",
-    field_docs="dmpc.robots.go2.fields:FIELD_DOCS",
-    policy_obs=("base_ang_vel", "gravity", "command", "q", "qdot", "prev_action"),  # the 45-D proprioception
-    gym_id=GYM_ID,
 )
 register_robot(ROBOT)
 
@@ -49,13 +52,14 @@ def register_gym_id() -> None:
 if "gymnasium" in sys.modules:
     register_gym_id()
 
+# name -> "module:attribute"; the env, config and layout as the registry entry names them
 _LAZY = {
-    "Go2Env": "dmpc.robots.go2.env",
-    "Go2VecEnv": "dmpc.robots.go2.env",
-    "Go2Config": "dmpc.robots.go2.config",
-    "Demonstrator": "dmpc.robots.go2.demonstrator",
-    "BatchedDemonstrator": "dmpc.robots.go2.demonstrator",
-    "layout": "dmpc.robots.go2.constants",
+    "Go2Env": ROBOT.env,
+    "Go2VecEnv": ROBOT.vec_env,
+    "Go2Config": ROBOT.config,
+    "layout": ROBOT.layout,
+    "Demonstrator": "dmpc.robots.go2.demonstrator:Demonstrator",
+    "BatchedDemonstrator": "dmpc.robots.go2.demonstrator:BatchedDemonstrator",
 }
 
 __all__ = ["GYM_ID", "ROBOT", "register_gym_id", *_LAZY]
@@ -63,5 +67,6 @@ __all__ = ["GYM_ID", "ROBOT", "register_gym_id", *_LAZY]
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
+        module, attribute = _LAZY[name].split(":")
+        return getattr(importlib.import_module(module), attribute)
     raise AttributeError(f"module 'dmpc.robots.go2' has no attribute '{name}'")
