@@ -95,9 +95,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = "--debug" in argv  # accepted anywhere on the line, not only before the subcommand
     argv = [a for a in argv if a != "--debug"]
     name = _chosen(argv)
-    _ARGV[:] = argv
-    parser = build_parser(only=name or "")
-    args, extra = parser.parse_known_args(argv)
+    _ARGV[:] = argv  # read by builders while this line is parsed, then cleared (no later caller sees it)
+    try:
+        parser = build_parser(only=name or "")
+        args, extra = parser.parse_known_args(argv)
+    finally:
+        _ARGV.clear()
     args.debug = debug
     # Hydra overrides may follow flags (`dmpc run t.yaml -m a=1,2 b=3`): argparse leaves them over.
     overrides = [a for a in extra if "=" in a or a.startswith("~")]
