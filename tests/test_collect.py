@@ -352,6 +352,28 @@ def test_go2_collection(tmp_path: Path) -> None:
     assert ds.labels("mech_power", 8, offset=1).shape[0] == ds.num_windows(8)
 
 
+def test_go2_observed_states_are_the_delayed_rows_a_planner_sees(tmp_path: Path) -> None:
+    """--states observed records info['observed_state']: the measured blocks 2 steps old at 40 ms latency."""
+    from dmpc.robots.go2.constants import layout
+
+    lay = layout()
+    run = dict(seconds=0.5, workers=1, seed=4, env={"latency_s": 0.04}, progress=False)
+    collect(tmp_path / "true.h5", 1, **run)
+    collect(tmp_path / "seen.h5", 1, states="observed", **run)
+    true, seen = Dataset(tmp_path / "true.h5").episode(0), Dataset(tmp_path / "seen.h5").episode(0)
+    np.testing.assert_array_equal(true["action"], seen["action"])  # the same episode, recorded two ways
+    assert Dataset(tmp_path / "seen.h5").meta["collect"]["states"] == "observed"
+    lag = 2
+    for name in ("base_lin_vel", "base_ang_vel", "gravity", "q", "qdot"):
+        cols = lay.slice(name)
+        np.testing.assert_allclose(seen["state"][lag:, cols], true["state"][:-lag, cols], atol=1e-6, err_msg=name)
+        assert not np.allclose(seen["state"][lag:, cols], true["state"][lag:, cols]), name
+    for name in ("command", "prev_action"):  # not measured: current in both
+        np.testing.assert_array_equal(seen["state"][:, lay.slice(name)], true["state"][:, lay.slice(name)])
+    with pytest.raises(DmpcError, match="states"):
+        CollectOptions.build(out="x.h5", episodes=1, states="future")
+
+
 def test_go2_push_and_schedule_reach_the_env(tmp_path: Path) -> None:
     path = tmp_path / "go2.h5"
     collect(path, 1, seconds=2.5, workers=1, seed=1, push_fraction=1.0, schedule_fraction=1.0,

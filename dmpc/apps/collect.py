@@ -98,6 +98,9 @@ class CollectOptions(Settings):
     resume: bool = pydantic.Field(False, description="continue an existing dataset up to --episodes")
     robot: str = pydantic.Field("go2", description="robot whose recipe runs the episodes")
     env: dict[str, Any] = pydantic.Field(default_factory=dict, description="robot env-config overrides")
+    states: Literal["true", "observed"] = pydantic.Field(
+        "true", description="the state each row records: the env's true state, or the one a planner sees "
+                            "(info['observed_state']: delayed by the env's observation latency, when it has one)")
     progress: bool = pydantic.Field(True, description="show a progress bar")
     start_method: Literal["auto", "fork", "spawn", "forkserver"] = pydantic.Field(
         "auto", description="how worker processes start (auto: fork on Linux, else spawn)")
@@ -188,7 +191,7 @@ def run_episode(recipe: Recipe, opts: CollectOptions, spec: dict[str, Any],
         rewards=np.asarray(ep.rewards),
         terminations=terminations,
         truncations=truncations,
-        state=np.stack(ep.states),
+        state=np.stack(ep.seen if opts.states == "observed" else ep.states),
         action=np.stack(ep.applied).reshape(ep.length, -1),
         labels={k: np.stack([np.asarray(x) for x in v]) for k, v in ep.labels.items()},
         commands=np.stack(ep.commands) if len(ep.commands) == ep.length else None,

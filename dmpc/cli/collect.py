@@ -21,7 +21,8 @@ from typing import Any
 from dmpc.cli import command, console, current_argv
 from dmpc.errors import DmpcError
 
-_OWN = ("out", "episodes", "seconds", "workers", "seed", "resume", "robot", "env", "progress", "start_method")
+_OWN = ("out", "episodes", "seconds", "workers", "seed", "resume", "robot", "env", "states", "progress",
+        "start_method")
 
 
 def _range_arg(text: str) -> tuple[float, float]:
@@ -118,6 +119,8 @@ def add_collect_arguments(parser: argparse.ArgumentParser, robot: str | None = N
                    help="import this module or .py file first (a robot of your own registers there); repeatable")
     p.add_argument("--env", type=_env_arg, action="append", default=[], metavar="KEY=VALUE",
                    help=d["env"].description + " (repeatable; dotted keys, JSON values)")
+    p.add_argument("--states", choices=["true", "observed"], default=None,
+                   help=d["states"].description + " (default: true)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.add_argument("--start-method", choices=["auto", "fork", "spawn", "forkserver"], default=None,
                    help="how worker processes start (default auto: fork on Linux, else spawn)")
