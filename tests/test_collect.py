@@ -363,6 +363,9 @@ def test_go2_observed_states_are_the_delayed_rows_a_planner_sees(tmp_path: Path)
     true, seen = Dataset(tmp_path / "true.h5").episode(0), Dataset(tmp_path / "seen.h5").episode(0)
     np.testing.assert_array_equal(true["action"], seen["action"])  # the same episode, recorded two ways
     assert Dataset(tmp_path / "seen.h5").meta["collect"]["states"] == "observed"
+    assert "states" not in Dataset(tmp_path / "true.h5").meta["collect"]  # the default: older files resume as before
+    with pytest.raises(DmpcError, match="states"):  # a file is not continued with the other kind of rows
+        collect(tmp_path / "seen.h5", 2, resume=True, **run)
     lag = 2
     for name in ("base_lin_vel", "base_ang_vel", "gravity", "q", "qdot"):
         cols = lay.slice(name)

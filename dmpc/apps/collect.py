@@ -139,8 +139,14 @@ class CollectOptions(Settings):
             raise model.error(exc) from None
 
     def identity(self) -> dict[str, Any]:
-        """The options that define the spec list (stored in the file, compared on resume)."""
-        return to_jsonable({k: v for k, v in self.model_dump(mode="json").items() if k not in NON_IDENTITY})
+        """The options that define the spec list and what is recorded (stored in the file, compared on resume).
+
+        ``states`` is left out at its default, so files collected before the option resume as before.
+        """
+        out = {k: v for k, v in self.model_dump(mode="json").items() if k not in NON_IDENTITY}
+        if out.get("states") == "true":
+            del out["states"]
+        return to_jsonable(out)
 
 
 _MODELS: dict[type, type[CollectOptions]] = {}
