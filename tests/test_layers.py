@@ -98,3 +98,44 @@ def test_the_rule_catches_an_inversion(tmp_path: Path) -> None:
     probe = tmp_path / "probe.py"
     probe.write_text(text)
     assert any(kind(m) in FORBIDDEN["engine"] for m in imports(probe))
+
+
+# The algorithms that read best as one function (each documented where it lives); everything else
+# stays within one screen.
+LONG_ALGORITHMS = {
+    "dmpc/constraints/admm.py::BatchedADMM.solve",
+    "dmpc/robots/go2/demonstrator.py::Demonstrator.act",
+}
+MAX_FUNCTION_LINES = 80
+
+
+def long_functions(root: Path) -> dict[str, int]:
+    """``file::Class.function`` -> lines, for every function in ``root`` longer than the limit."""
+    out: dict[str, int] = {}
+    for path in sorted(root.rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        stack: list[tuple[ast.AST, str]] = [(tree, "")]
+        while stack:
+            node, prefix = stack.pop()
+            for child in ast.iter_child_nodes(node):
+                if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                    name = f"{prefix}{child.name}"
+                    if not isinstance(child, ast.ClassDef):
+                        lines = child.end_lineno - child.lineno + 1
+                        if lines > MAX_FUNCTION_LINES:
+                            out[f"{path.relative_to(root.parent).as_posix()}::{name}"] = lines
+                    stack.append((child, f"{name}."))
+    return out
+
+
+def test_no_function_is_longer_than_80_lines_but_the_documented_algorithms() -> None:
+    found = long_functions(PACKAGE)
+    assert set(found) <= LONG_ALGORITHMS, {k: v for k, v in found.items() if k not in LONG_ALGORITHMS}
+    assert set(found) == LONG_ALGORITHMS, f"shorter now, drop from LONG_ALGORITHMS: {LONG_ALGORITHMS - set(found)}"
+
+
+def test_the_length_rule_catches_a_long_function(tmp_path: Path) -> None:
+    (tmp_path / "pkg").mkdir()
+    body = "\n".join(f"        x{i} = {i}" for i in range(MAX_FUNCTION_LINES))  # 80 lines under the def: 81
+    (tmp_path / "pkg" / "m.py").write_text(f"class C:\n    def f(self):\n{body}\n\n\ndef g():\n    return 1\n")
+    assert long_functions(tmp_path / "pkg") == {"pkg/m.py::C.f": MAX_FUNCTION_LINES + 1}
