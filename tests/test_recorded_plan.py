@@ -281,18 +281,21 @@ def test_a_scheduler_step_adds_the_noise_it_is_given() -> None:
             assert sch.adds_noise(k) == (k != 1 if isinstance(sch, DDPMScheduler) else sch.prev_timestep(k) != 0)
 
 
-def test_the_controller_leaves_recording_out_of_plan_latency() -> None:
-    """Latency is the plan's wall time less PlanResult.recording_ms (here a 0.5 s stand-in for a recording)."""
-    import time
+def test_the_controller_leaves_recording_out_of_plan_latency(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Latency is the plan's wall time less PlanResult.recording_ms: on a clock the test drives, a plan that
+    takes 520 ms of which 500 ms were recording reports 20 ms (the machine's own speed plays no part)."""
+    import types
 
-    from dmpc.mpc import MPCController
+    from dmpc.mpc import MPCController, runtime
 
+    clock = [0.0]
+    monkeypatch.setattr(runtime, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
     sampler = _sampler(False, constraints=None)
     plan = sampler.plan
 
     def slow_plan(*args: object, **kwargs: object) -> object:
         result = plan(*args, **kwargs)  # type: ignore[arg-type]
-        time.sleep(0.5)
+        clock[0] += 0.520
         result.recording_ms = 500.0
         return result
 
@@ -302,7 +305,8 @@ def test_the_controller_leaves_recording_out_of_plan_latency() -> None:
         for _ in range(16):
             ctrl.act(S0)
         lat = ctrl.stats()["latency_ms"]
-    assert len(lat) >= 2 and max(lat) < 400.0  # the plans themselves take well under 0.4 s
+    assert len(lat) >= 2
+    assert lat == pytest.approx([20.0] * len(lat), abs=1e-6)
 
 
 def test_without_torch_custom_ops_solver_projections_are_not_recordable(monkeypatch: pytest.MonkeyPatch) -> None:
