@@ -14,6 +14,9 @@
 #   bash scripts/reproduce_checkpoint.sh dr      # dmpc/assets/go2_walk_dr: the prior pretrained on randomized
 #                                                #   data (1,000 episodes of 20 s, half under the paper's DR,
 #                                                #   ~5 min collection, ~12 min training on 2 CPU cores)
+#   bash scripts/reproduce_checkpoint.sh dr_obs  # dmpc/assets/go2_walk_dr_obs: the same episodes as dr, each row
+#                                                #   recording the latency-delayed state the planner sees
+#                                                #   (--states observed); the same training recipe
 # The shipped go2_walk, go2_walk_small and go2_walk_policy come out bit-identical at commit 9741904
 # (before the privileged demonstrator and the paper's friction semantics); later commits collect the
 # new demonstrator's data, on which `default` trains a prior that walks with other numbers (walk E_v
@@ -37,7 +40,8 @@ case "$VARIANT" in
   finetuned) NAME=go2_walk_finetuned ;;
   policy) NAME=go2_walk_policy; STEPS=${STEPS:-8000} ;;
   dr) NAME=go2_walk_dr; WIDTH=128; STEPS=${STEPS:-12000}; VAL_EVERY=3000 ;;
-  *) echo "usage: $0 [default|small|finetuned|policy|dr]" >&2; exit 2 ;;
+  dr_obs) NAME=go2_walk_dr_obs; WIDTH=128; STEPS=${STEPS:-12000}; VAL_EVERY=3000 ;;
+  *) echo "usage: $0 [default|small|finetuned|policy|dr|dr_obs]" >&2; exit 2 ;;
 esac
 if [ "$VARIANT" = finetuned ]; then
   # randomized demonstrations for the replay mix, then reward-weighted finetuning of go2_walk
@@ -68,6 +72,10 @@ DATA=data/go2.h5
 if [ "$VARIANT" = dr ]; then
   DATA=data/go2_dr_pre.h5
   dmpc collect --out "$DATA" --episodes 1000 --seconds 20 --workers 2 --seed 11 --randomize 0.5 --privileged 0 --resume
+elif [ "$VARIANT" = dr_obs ]; then
+  DATA=data/go2_dr_obs.h5
+  dmpc collect --out "$DATA" --episodes 1000 --seconds 20 --workers 2 --seed 11 --randomize 0.5 --privileged 0 \
+    --states observed --resume
 else
   dmpc collect --out "$DATA" --episodes 240 --seconds 20 --workers 2 --seed 0 --resume
 fi
