@@ -119,8 +119,8 @@ def add_collect_arguments(parser: argparse.ArgumentParser, robot: str | None = N
                    help="import this module or .py file first (a robot of your own registers there); repeatable")
     p.add_argument("--env", type=_env_arg, action="append", default=[], metavar="KEY=VALUE",
                    help=d["env"].description + " (repeatable; dotted keys, JSON values)")
-    p.add_argument("--states", choices=["true", "observed"], default=None,
-                   help=d["states"].description + " (default: true)")
+    p.add_argument("--states", choices=typing.get_args(d["states"].annotation), default=None,
+                   help=f"{d['states'].description} (default: {d['states'].default})")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.add_argument("--start-method", choices=["auto", "fork", "spawn", "forkserver"], default=None,
                    help="how worker processes start (default auto: fork on Linux, else spawn)")
