@@ -224,18 +224,26 @@ def start_child(path: Path, episodes: int, workers: int, seconds: float = 1.0) -
     return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def wait_for_episodes(path: Path, n: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
+def wait_for_episodes(path: Path, n: int, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    """Until the collector's file holds ``n`` complete episodes. The timeout is generous: under a full
+    parallel test run the child's imports and its two workers share 2 cores with 3 other test processes;
+    a failure says what the reader last saw and what the child printed."""
+    deadline, last = time.monotonic() + timeout, "no file yet"
     while time.monotonic() < deadline:
-        assert proc.poll() is None, f"collector exited early: {proc.communicate()}"
+        if proc.poll() is not None:
+            raise AssertionError(f"collector exited early (rc {proc.returncode}): {proc.communicate()}")
         try:
-            if path.exists() and len(Dataset(path)) >= n:
-                return
-        except DmpcError:
-            pass  # caught the file mid-creation
+            if path.exists():
+                found = len(Dataset(path))
+                if found >= n:
+                    return
+                last = f"{found} episodes"
+        except DmpcError as exc:
+            last = str(exc)  # caught the file mid-creation
         time.sleep(0.05)
     proc.kill()
-    raise AssertionError(f"no {n} episodes after {timeout} s")
+    _, err = proc.communicate()
+    raise AssertionError(f"no {n} episodes after {timeout} s (last read: {last}); child stderr: {err[-2000:]}")
 
 
 def check_readable(path: Path, workers: int = 1) -> Dataset:
