@@ -385,6 +385,22 @@ def test_go2_observed_states_are_the_delayed_rows_a_planner_sees(tmp_path: Path)
         CollectOptions.build(out="x.h5", episodes=1, states="future")
 
 
+def test_go2_collect_notes_privileged_randomized_episodes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Randomized episodes with the privileged demonstrator run, with a one-line note pointing at --privileged 0."""
+    from dmpc.cli import main
+
+    recipe = Go2Recipe()
+    assert recipe.notes(CollectOptions.build(recipe, out="x.h5", episodes=1, randomize=0.5, privileged=0.0)) == []
+    assert recipe.notes(CollectOptions.build(recipe, out="x.h5", episodes=1, randomize=0.0)) == []
+    base = ["collect", "-n", "1", "--seconds", "0.1", "--workers", "1", "--no-progress", "--randomize", "1"]
+    assert main([*base, "--out", str(tmp_path / "p.h5")]) == 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "note: --randomize 1 with --privileged 1" in err and "--privileged 0" in err
+    assert len(Dataset(tmp_path / "p.h5")) == 1  # a note, not a refusal
+    assert main([*base, "--privileged", "0", "--out", str(tmp_path / "np.h5")]) == 0
+    assert "note:" not in capsys.readouterr().err
+
+
 def test_go2_push_and_schedule_reach_the_env(tmp_path: Path) -> None:
     path = tmp_path / "go2.h5"
     collect(path, 1, seconds=2.5, workers=1, seed=1, push_fraction=1.0, schedule_fraction=1.0,

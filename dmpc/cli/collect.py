@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import sys
 import types
 import typing
 from pathlib import Path
@@ -180,8 +181,13 @@ def _args(p: argparse.ArgumentParser) -> None:
 
 @command("collect", "run the demonstrator and write episodes to a dataset (interrupt-safe, resumable)", _args)
 def _collect(args: argparse.Namespace) -> int:
-    from dmpc.apps.collect import collect_with, format_result
+    from dmpc.apps.collect import collect_with, format_result, get_recipe
+    from dmpc.robots.recipes import recipe_notes
 
-    result = collect_with(options_from_args(args))
+    opts = options_from_args(args)
+    recipe = get_recipe(opts.robot)
+    for line in recipe_notes(recipe, opts):
+        print(f"dmpc collect: note: {line}", file=sys.stderr, flush=True)
+    result = collect_with(opts, recipe)
     console().print(format_result(result))
     return 130 if getattr(result, "interrupted", False) else 0

@@ -68,6 +68,9 @@ class Recipe(Protocol):
         """Raise DmpcError for options this robot cannot run."""
         ...
 
+    # Optional: ``notes(opts) -> list[str]``, one line each about options that run but are likely not
+    # what was meant; ``dmpc collect`` prints them to stderr before it starts (:func:`recipe_notes`).
+
     def spec(self, opts: Any, index: int) -> dict[str, Any]:
         """Spec ``index`` (JSON-able), a function of ``opts.seed`` and ``index`` only."""
         ...
@@ -75,6 +78,12 @@ class Recipe(Protocol):
     def episode(self, opts: Any, spec: dict[str, Any]) -> DemoEpisode:
         """The env and demonstrator of one spec (in a worker or in-process)."""
         ...
+
+
+def recipe_notes(recipe: Recipe, opts: Any) -> list[str]:
+    """The recipe's ``notes`` on these options (none when it has no ``notes`` method)."""
+    notes = getattr(recipe, "notes", None)
+    return list(notes(opts)) if callable(notes) else []
 
 
 def spec_rng(seed: int, index: int) -> np.random.Generator:

@@ -153,6 +153,14 @@ class Go2Recipe:
                     f"[{vlo}, {vhi}]"
                 )
 
+    def notes(self, opts: Any) -> list[str]:
+        """Options that run but are rarely what is meant."""
+        if opts.randomize > 0 and opts.privileged > 0:
+            return [f"--randomize {opts.randomize:g} with --privileged {opts.privileged:g}: in those episodes the "
+                    "demonstrator adapts to what the env randomized, which a prior trained on the rows cannot "
+                    "see; pass --privileged 0 for prior or replay data (docs/go2.md, Collecting data)"]
+        return []
+
     def _command(self, opts: Any, rng: np.random.Generator) -> list[float]:
         if rng.uniform() < opts.stand_fraction:
             return [0.0, 0.0, 0.0]
