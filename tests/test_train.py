@@ -305,3 +305,22 @@ def test_train_from_dataset_file(tmp_path: Path) -> None:
         train(_cfg(tmp_path / "run2", dataset=str(tmp_path / "nodt.h5"), steps=1), progress=False)
     assert train(_cfg(tmp_path / "run3", dataset=str(tmp_path / "nodt.h5"), steps=1, dt=0.05),
                  progress=False) == tmp_path / "run3"
+
+
+def test_cli_no_progress_prints_only_the_checkpoint_and_resumes_either_way(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`dmpc train --no-progress` (for logs): no bar, no closing line, one `checkpoint:` line; progress is an
+    operational field, so a run started with it continues without it."""
+    from dmpc.cli import main
+
+    _write_dataset(tmp_path / "demo.h5")
+    args = ["train", "--dataset", str(tmp_path / "demo.h5"), "--out", str(tmp_path / "run"), "--horizon", str(H),
+            "--batch-size", "8", "--warmup-steps", "1", "--save-every", "2", "--val-every", "2", "--log-every", "1",
+            "--model-kwargs", json.dumps(TINY_UNET), "--device", "cpu"]
+    assert main([*args, "--steps", "2", "--no-progress"]) == 0
+    out = capsys.readouterr()
+    assert out.out.splitlines() == [f"checkpoint: {tmp_path / 'run'}"] and out.err == ""
+    assert main([*args, "--steps", "2", "--resume"]) == 0  # with the bar this time: the same run
+    out = capsys.readouterr().out
+    assert "trained 2 steps" in out and out.rstrip().endswith(f"checkpoint: {tmp_path / 'run'}")
+    assert load_checkpoint(tmp_path / "run", "cpu").step == 2

@@ -18,7 +18,7 @@ Both are rewritten every ``save_every`` steps and at the end, each atomically (t
 the weights, optimizer moments and RNG state and continues to ``steps``. On the same device this
 reproduces an uninterrupted run bit for bit. The config must be the same as the saved one except for
 the operational fields (``RESUME_FREE_FIELDS``: out, device, logging/saving cadence, resume,
-overwrite); otherwise a DmpcError names the fields that differ.
+overwrite, progress); otherwise a DmpcError names the fields that differ.
 
 Under ``torchrun --nproc_per_node=W`` the same run is data-parallel (:mod:`dmpc.apps.distributed`):
 ``batch_size`` stays the global minibatch, every rank draws it (indices, k, noise) from the same
@@ -76,7 +76,8 @@ STATE_FORMAT = "dmpc-train-state"
 STATE_VERSION = 1
 
 #: Fields that may change between a run and its resumption (they do not change the numbers).
-RESUME_FREE_FIELDS = frozenset({"out", "device", "save_every", "log_every", "val_every", "resume", "overwrite"})
+RESUME_FREE_FIELDS = frozenset({"out", "device", "save_every", "log_every", "val_every", "resume", "overwrite",
+                                "progress"})
 
 
 class TrainConfig(Settings):
@@ -121,6 +122,7 @@ class TrainConfig(Settings):
     val_max_windows: int = Field(4096, ge=1, description="at most this many held-out windows per validation")
     resume: bool = Field(False, description="continue the run saved in out (same config) instead of starting")
     overwrite: bool = Field(False, description="start afresh even if out already holds a run")
+    progress: bool = Field(True, description="show a progress bar (loss, val loss) and a closing line")
 
     @field_validator("model")
     @classmethod
@@ -494,8 +496,10 @@ def train_on_windows(
                          callback=callback)
 
 
-def train(cfg: TrainConfig, progress: bool = True, callback: Callback | None = None) -> Path:
-    """Pretrain on ``cfg.dataset``; returns the output folder (a loadable checkpoint folder)."""
+def train(cfg: TrainConfig, progress: bool | None = None, callback: Callback | None = None) -> Path:
+    """Pretrain on ``cfg.dataset``; returns the output folder (a loadable checkpoint folder).
+    ``progress`` (default: ``cfg.progress``) shows the progress bar."""
+    progress = cfg.progress if progress is None else progress
     if cfg.dataset is None:
         raise DmpcError("dataset: required (path of an HDF5 episode file)")
     _check_model_kwargs(cfg)
