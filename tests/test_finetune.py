@@ -76,7 +76,8 @@ def test_config_refusals_are_one_line() -> None:
     cases = [({"temperature": 0}, "temperature"), ({"temperature": -0.5}, "temperature"),
              ({"top_k": 300, "batch_size": 128}, "top_k: 300 exceeds batch_size 128"),
              ({"mix_ratio": 0.5}, "mix_ratio"), ({"tempreature": 1.0}, "tempreature: unknown key"),
-             ({"checkpoint": None}, "checkpoint: required")]
+             ({"checkpoint": None}, "checkpoint: required"),
+             ({"episode_baseline": True, "command_bins": 2}, "choose one baseline")]
     for extra, match in cases:
         values: dict[str, Any] = {"checkpoint": "c", **extra}
         with pytest.raises(DmpcError, match=match) as info:
@@ -136,6 +137,38 @@ def test_command_advantage_hand_computed() -> None:
     assert ft.command_advantage([empty], LAYOUT, 2)[0] is empty
     with pytest.raises(DmpcError, match="no 'command' field"):
         ft.command_advantage([ws], Layout((Field("x", 2), Field("a", 1, "action"))), 2)
+
+
+def test_episode_advantage_hand_computed() -> None:
+    """A window's return minus its episode's mean return without the fall penalty; pre-fall windows keep it."""
+    from dmpc.io.windows import WindowSet
+
+    rows = torch.zeros((6, LAYOUT.dim))
+    # episode 0 (easy): 1.6, 1.4, 1.5; episode 1 (a hard randomization): 1.0, 1.2, and a window before its fall
+    returns = torch.tensor([1.6, 1.4, 1.5, 1.0, 1.2, 1.1 - 2.0])
+    fell = torch.tensor([False, False, False, False, False, True])
+    ws = WindowSet(rows, torch.arange(6), 1, episode_ids=torch.tensor([0, 0, 0, 7, 7, 7]), returns=returns, fell=fell)
+    adv = ft.episode_advantage(ws, fall_penalty=2.0)
+    assert adv.returns.tolist() == pytest.approx([0.1, -0.1, 0.0, -0.1, 0.1, 0.0 - 2.0], abs=1e-6)
+    assert adv.rows is ws.rows and ws.returns is returns  # nothing else changes
+    # absolute returns keep only the easy episode's windows; advantages keep the best of each episode
+    assert set(torch.topk(returns, 2).indices.tolist()) == {0, 2}
+    assert set(reward_weights(adv.returns, 1.0, 2).nonzero().flatten().tolist()) == {0, 4}
+    with pytest.raises(DmpcError, match="episode ids"):
+        ft.episode_advantage(WindowSet(rows, torch.arange(6), 1, returns=returns, fell=fell), 2.0)
+    empty = WindowSet(rows[:0], torch.arange(0), 1, returns=torch.zeros(0))
+    assert ft.episode_advantage(empty, 2.0) is empty
+
+
+def test_cut_windows_records_each_windows_episode() -> None:
+    """cut_windows gives every window its segment's index, which the episode baseline groups by."""
+    spec = ft.ReturnSpec(lambda rows, layout: rows[:, 0].to(torch.float64), fall_penalty=1.0, fall_window=0)
+    rows = torch.arange(9, dtype=torch.float32)[:, None].repeat(1, 2)
+    ws = ft.cut_windows(rows, torch.tensor([4, 2, 3]), torch.tensor([False, False, True]), 2, 1, spec, LAYOUT)
+    assert ws.episode_ids.tolist() == [0, 0, 0, 1, 2, 2] and ws.fell.tolist() == [False] * 5 + [True]
+    assert ws.returns.tolist() == pytest.approx([0.5, 1.5, 2.5, 4.5, 6.5, 7.5 - 1.0])
+    adv = ft.episode_advantage(ws, 1.0)
+    assert adv.returns.tolist() == pytest.approx([-1.0, 0.0, 1.0, 0.0, -0.5, 0.5 - 1.0])
 
 
 def test_replay_buffer_keeps_the_newest_windows() -> None:

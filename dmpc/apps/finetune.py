@@ -27,6 +27,9 @@ Each iteration:
    their mean (:func:`reward_weights`). With ``command_bins`` > 0, R_r is replaced by its advantage
    over the replay and dataset windows of the same command cell (:func:`command_advantage`), so a
    backward or turning window competes with windows of its own command, not with forward walking's.
+   With ``episode_baseline``, R_r is replaced by R_r minus the mean unpenalized return of its own
+   episode's windows (:func:`episode_advantage`): a window competes with how its episode went, so the
+   episodes that a hard randomization made worse are not filtered out as a whole.
 5. **Save** (atomically) ``finetune_state.safetensors`` -- weights, EMA (when ``ema_decay``), AdamW
    moments, normalizer, the replay buffer, and in its header the iteration count, the config and the
    return history -- then a loadable ``checkpoint.json`` + ``checkpoint.safetensors`` (``dmpc run`` it
@@ -165,6 +168,9 @@ class FinetuneConfig(Settings):
     command_bins: int = Field(0, ge=0, description="0: weight windows by their return; n > 0: by their advantage "
                                                    "over the windows whose command (vx, vy, yaw) lies in the same "
                                                    "cell of an n-per-component grid (a baseline per command bin)")
+    episode_baseline: bool = Field(False, description="weight windows by their return minus their episode's mean "
+                                                      "return without the fall penalty (a baseline per episode: "
+                                                      "hard randomizations are not filtered out as a whole)")
     from_scratch: bool = Field(False, description="random init, no demonstrations (normalizer from the first "
                                                   "rollouts)")
     model: str | None = Field(None, description="from_scratch without checkpoint: the architecture: "
@@ -201,6 +207,9 @@ class FinetuneConfig(Settings):
             raise ValueError("checkpoint: required (the prior to finetune), unless from_scratch")
         if self.resume and self.overwrite:
             raise ValueError("resume and overwrite exclude each other")
+        if self.episode_baseline and self.command_bins:
+            raise ValueError("episode_baseline and command_bins: choose one baseline (an episode's command is "
+                             "part of what its own baseline accounts for)")
         if self.model is not None and self.model_kwargs:
             bad = [k for k in self.model_kwargs if k not in model_arguments(self.model)]
             if bad:
@@ -279,22 +288,25 @@ class ReturnSpec:
 
 def cut_windows(rows: torch.Tensor, seg_len: torch.Tensor, seg_fell: torch.Tensor, length: int, stride: int,
                 spec: ReturnSpec, layout: Layout) -> WindowSet:
-    """Windows of every segment (consecutive rows of one episode) and their realized returns."""
-    starts, fell = [], []
+    """Windows of every segment (consecutive rows of one episode) and their realized returns; a window's
+    ``episode_ids`` entry is its segment's index."""
+    starts, fell, ids = [], [], []
     offset = 0
-    for n, f in zip(seg_len.tolist(), seg_fell.tolist(), strict=True):
+    for i, (n, f) in enumerate(zip(seg_len.tolist(), seg_fell.tolist(), strict=True)):
         if n >= length:
             s = torch.arange(0, n - length + 1, stride, dtype=torch.long)
             starts.append(s + offset)
+            ids.append(torch.full_like(s, i))
             fell.append(torch.full_like(s, False, dtype=torch.bool) if not f
                         else (s + length - 1 >= n - 1 - spec.fall_window))
         offset += n
     st = torch.cat(starts) if starts else torch.zeros(0, dtype=torch.long)
+    ep = torch.cat(ids) if ids else torch.zeros(0, dtype=torch.long)
     fl = torch.cat(fell) if fell else torch.zeros(0, dtype=torch.bool)
     r = spec.row_rewards(rows, layout) if rows.shape[0] else torch.zeros(0)
     cs = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(r.to(torch.float64), 0)])
     ret = (cs[st + length] - cs[st]) / length - spec.fall_penalty * fl.to(torch.float64)
-    return WindowSet(rows, st, length, returns=ret.to(torch.float32), fell=fl)
+    return WindowSet(rows, st, length, episode_ids=ep, returns=ret.to(torch.float32), fell=fl)
 
 
 def command_advantage(pools: list[WindowSet], layout: Layout, bins: int, field: str = "command") -> list[WindowSet]:
@@ -327,6 +339,28 @@ def command_advantage(pools: list[WindowSet], layout: Layout, bins: int, field: 
         keep = ws.returns is not None and ws.num_windows
         out.append(replace(ws, returns=next(parts).to(ws.returns.dtype)) if keep else ws)  # type: ignore[union-attr]
     return out
+
+
+def episode_advantage(ws: WindowSet, fall_penalty: float) -> WindowSet:
+    """``ws`` with every window's return R_r replaced by R_r minus its episode's baseline.
+
+    The baseline is the mean over the episode's windows of the return without the fall penalty,
+    ``R_r + fall_penalty * fell``; so a window before a fall keeps its penalty (it still loses), and
+    every other window competes with how its own episode went: the windows of an episode whose
+    randomization made tracking hard are no longer ranked below every window of an easy one (under
+    the top-K filter of absolute returns the pretraining data's randomized windows were kept 10x less
+    often than its nominal ones, docs/neural-rewards-and-finetuning.md). Needs ``episode_ids``.
+    """
+    if ws.returns is None or ws.num_windows == 0:
+        return ws
+    if ws.episode_ids is None or ws.fell is None:
+        raise DmpcError("episode_baseline: these windows carry no episode ids")
+    r = ws.returns.to(torch.float64)
+    track = r + float(fall_penalty) * ws.fell.to(torch.float64)
+    _, ep = torch.unique(ws.episode_ids, return_inverse=True)
+    total = torch.zeros(int(ep.max()) + 1, dtype=torch.float64).index_add_(0, ep, track)
+    base = (total / torch.bincount(ep).to(torch.float64))[ep]
+    return replace(ws, returns=(r - base).to(ws.returns.dtype))
 
 
 def windows_in_range(ws: WindowSet, normalizer: Normalizer, limit: float | None) -> WindowSet:
@@ -650,7 +684,11 @@ class _Finetune:
 
     def _weighted(self, windows: WindowSet) -> tuple[WindowSet, list[WindowSet]]:
         """The replay windows and the datasets' with the returns the training weights are made of
-        (advantages over shared command cells with ``command_bins``, else as scored)."""
+        (advantages over their episode with ``episode_baseline``, over shared command cells with
+        ``command_bins``, else as scored)."""
+        if self.cfg.episode_baseline:
+            penalty = self.cfg.fall_penalty
+            return episode_advantage(windows, penalty), [episode_advantage(d, penalty) for d in self.data]
         if not self.cfg.command_bins:
             return windows, self.data
         buffer, *data = command_advantage([windows, *self.data], self.layout, self.cfg.command_bins)
@@ -867,6 +905,7 @@ __all__ = [
     "ReturnSpec",
     "WindowSet",
     "command_advantage",
+    "episode_advantage",
     "cut_windows",
     "dataset_windows",
     "finetune",
