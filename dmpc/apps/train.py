@@ -90,7 +90,8 @@ class TrainConfig(Settings):
                                                   "train_on_windows")
     out: str = Field("runs/train", description="output folder (checkpoint, resumable state, log)")
     horizon: int = Field(11, ge=1, description="H: planned steps after the current one; windows are H + 1 steps")
-    steps: int = Field(20_000, ge=1, description="optimizer steps in total (a resumed run continues to this)")
+    steps: int = Field(20_000, ge=1, description="optimizer steps in total; a resumed run continues to the same "
+                                                "total (it sets the learning-rate schedule, so resume refuses another)")
     batch_size: int = Field(256, ge=1, description="windows per step, drawn uniformly with replacement")
     lr: float = Field(5e-4, gt=0, description="peak AdamW learning rate")
     lr_schedule: Literal["cosine", "constant"] = Field("cosine", description="after warmup: cosine decay to "
