@@ -310,7 +310,7 @@ def test_train_from_dataset_file(tmp_path: Path) -> None:
 def test_cli_no_progress_prints_only_the_checkpoint_and_resumes_either_way(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`dmpc train --no-progress` (for logs): no bar, no closing line, one `checkpoint:` line; progress is an
-    operational field, so a run started with it continues without it."""
+    operational field, so a run started without the bar resumes with it."""
     from dmpc.cli import main
 
     _write_dataset(tmp_path / "demo.h5")

@@ -331,9 +331,7 @@ def command_advantage(pools: list[WindowSet], layout: Layout, bins: int, field: 
     lo, hi = cmd.min(0).values, cmd.max(0).values
     width = (hi - lo).clamp_min(1e-12)
     idx = ((cmd - lo) / width * bins).floor().clamp(0, bins - 1).to(torch.long)  # (N, C), the max in the last bin
-    _, cell = torch.unique((idx * (bins ** torch.arange(cmd.shape[1]))).sum(1), return_inverse=True)
-    mean = torch.zeros(int(cell.max()) + 1, dtype=torch.float64).index_add_(0, cell, r)
-    adv = r - (mean / torch.bincount(cell).to(torch.float64))[cell]
+    adv = r - _group_means(r, (idx * (bins ** torch.arange(cmd.shape[1]))).sum(1))
     out, parts = [], iter(adv.split([ws.num_windows for ws in scored]))
     for ws in pools:
         keep = ws.returns is not None and ws.num_windows
@@ -357,10 +355,13 @@ def episode_advantage(ws: WindowSet, fall_penalty: float) -> WindowSet:
         raise DmpcError("episode_baseline: these windows carry no episode ids")
     r = ws.returns.to(torch.float64)
     track = r + float(fall_penalty) * ws.fell.to(torch.float64)
-    _, ep = torch.unique(ws.episode_ids, return_inverse=True)
-    total = torch.zeros(int(ep.max()) + 1, dtype=torch.float64).index_add_(0, ep, track)
-    base = (total / torch.bincount(ep).to(torch.float64))[ep]
-    return replace(ws, returns=(r - base).to(ws.returns.dtype))
+    return replace(ws, returns=(r - _group_means(track, ws.episode_ids)).to(ws.returns.dtype))
+
+
+def _group_means(values: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+    """(N,) float64 values, (N,) integer keys -> (N,): each entry's mean over the entries with its key."""
+    _, group = torch.unique(keys, return_inverse=True)
+    return (torch.bincount(group, weights=values) / torch.bincount(group))[group]
 
 
 def windows_in_range(ws: WindowSet, normalizer: Normalizer, limit: float | None) -> WindowSet:
