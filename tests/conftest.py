@@ -22,6 +22,23 @@ os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
 REPO = Path(__file__).resolve().parent.parent
 
 
+#: The test files that take longest, heaviest first (seconds on one worker, 2026-12-17, `python -m pytest
+#: --durations=0` summed per file: fuzz 59, recorded_plan 43, distributed 33, bad_input 26, collect 23,
+#: run 17, finetune 15, train 12, sampler 12, calibrate 11; the other 40 files 2-10 s each, 363 s in all).
+#: They are handed to the workers first (``--no-loadscope-reorder`` keeps this order; xdist's default
+#: puts files with many tests first, which left the 2-test fuzz file running alone at the end), so that
+#: the two workers finish together: 4 min 05 s -> see README for the run after this change.
+HEAVY_FIRST = ("test_fuzz.py", "test_recorded_plan.py", "test_distributed.py", "test_bad_input.py",
+               "test_collect.py", "test_run.py", "test_finetune.py", "test_train.py", "test_sampler.py",
+               "test_calibrate.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The heaviest files first (HEAVY_FIRST), the rest in collection order; a file's tests keep their order."""
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 @pytest.fixture(scope="session")
 def repo() -> Path:
     return REPO
