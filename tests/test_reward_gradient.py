@@ -122,3 +122,20 @@ def test_nan_in_the_reward_reaches_the_gradient() -> None:
     x[3, 4, :] = float("nan")
     (_, g), = rec(reward, x)  # the recorded graph has no NaN check: the sampler's direction check sees it
     assert not bool(torch.isfinite(g[3]).all()) and bool(torch.isfinite(g[0]).all())
+
+
+def test_a_recorded_graph_keeps_the_recorded_operators_and_their_rounding() -> None:
+    """TorchScript's graph optimizations split addmm into mm + add, which rounds differently (here 9.5e-7
+    at (16, 8) x (8, 8); a whole Go2 energy plan 2.6e-5-1.2e-4, enough to fail the recorded plan's check):
+    a replay runs without them and matches the eager numbers bit for bit, call after call."""
+    from dmpc.rewards.gradient import record_graph
+
+    gen = torch.Generator().manual_seed(0)
+    x, w, b = torch.randn(16, 8, generator=gen), torch.randn(8, 8, generator=gen), torch.randn(8, generator=gen)
+
+    def fn(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor]:
+        return (torch.addmm(b, x, w).tanh(),)
+
+    graph = record_graph(fn, (x, w, b))
+    for _ in range(4):  # the profiling executor rewrites a graph after its first runs
+        assert torch.equal(graph(x, w, b)[0], fn(x, w, b)[0])

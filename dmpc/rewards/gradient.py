@@ -50,13 +50,33 @@ Entry = tuple[list[str | None], list[float], Callable[..., torch.Tensor]]  # par
 
 def record_graph(fn: Callable[..., Any], inputs: tuple[torch.Tensor, ...]) -> Callable[..., Any]:
     """``fn`` recorded on ``inputs``: ``make_fx`` on fake tensors (a Python branch on a tensor's value fails
-    here instead of being baked in), then ``torch.jit.trace`` of that graph, replayed without Python."""
+    here instead of being baked in), then ``torch.jit.trace`` of that graph, replayed without Python
+    (:class:`Replay`)."""
     from torch.fx.experimental.proxy_tensor import make_fx
 
     with warnings.catch_warnings():  # the tracers' shape warnings and torch.jit's deprecation notice
         warnings.simplefilter("ignore")
         graph_module = make_fx(fn, tracing_mode="fake", _allow_non_fake_inputs=True)(*inputs)
-        return torch.jit.trace(graph_module, inputs, check_trace=False)  # type: ignore[no-any-return]
+        with torch.jit.optimized_execution(False):
+            return Replay(torch.jit.trace(graph_module, inputs, check_trace=False))
+
+
+class Replay:
+    """A recorded TorchScript graph, run with TorchScript's graph optimizations off.
+
+    The profiling executor rewrites a graph after its first runs, and its rewrites change the float
+    rounding: a whole Go2 plan of tasks/energy.yaml came out 2.6e-5 (one env) to 1.2e-4 (four envs)
+    from the eager plan, which failed the recorded plan's check, so that task always planned eagerly.
+    Without them the graph runs the recorded operators as they are: the eager numbers bit for bit, at
+    the same speed (that plan 14.2 ms against 14.4 ms optimized, eager 17.6 ms). The setting is
+    consulted when a graph runs (per thread), hence on every call."""
+
+    def __init__(self, graph: Callable[..., Any]) -> None:
+        self.graph = graph
+
+    def __call__(self, *args: torch.Tensor) -> Any:
+        with torch.jit.optimized_execution(False):
+            return self.graph(*args)
 
 
 def failure_reason(exc: BaseException) -> str:
