@@ -377,14 +377,17 @@ class FastProjector:
 
     # -- projection -----------------------------------------------------------------------------
     def project(self, tau: torch.Tensor) -> torch.Tensor:
-        """(B, L, D) -> (B, L, D) in tau's dtype and device (computed in float64). The input must be finite."""
+        """(B, L, D) -> (B, L, D) in tau's dtype and device (computed in float64). The input must be finite.
+
+        The groups' entries are disjoint, so each group reads its entries from the input, solves them in
+        float64 and writes them back in tau's dtype; the other entries are copied as they are."""
         B = tau.shape[0]
         flat = tau.detach().reshape(B, self.length * self.dim)
-        out = flat.to(torch.float64, copy=True)
+        out = flat.clone()
         for g in self.groups:
             idx = g.tensor("entries", tau.device)
-            out[:, idx] = g.solve(out[:, idx])
-        return out.reshape(tau.shape).to(tau.dtype)
+            out[:, idx] = g.solve(flat[:, idx].to(torch.float64)).to(out.dtype)
+        return out.reshape(tau.shape)
 
     @property
     def engines(self) -> list[BatchedADMM]:

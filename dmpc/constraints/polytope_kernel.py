@@ -19,7 +19,12 @@ the Gram matrix ``G = A A^T`` (m, m, computed once per matrix):
 5. Polish: the multipliers of the final W solved directly, ``lam_W = G_WW^-1 (A_W y - b_W)``,
    ``x = y - A_W^T lam_W``, and the KKT conditions checked to ``tol`` (as PolytopeQP's certificate):
    ``A x <= b + tol``, ``lam >= -tol``. An instance that fails, or needs more than ``max_iter`` steps,
-   is reported uncertified and the caller solves it another way.
+   is reported uncertified (x = y) and the caller solves it another way.
+
+The kernels take the points and bounds as they are and do everything per point in one pass: the
+residuals ``A y - b``, the tolerance ``tol_rel (1 + max |y|)``, points already inside returned
+unchanged, and the certificate's primal half ``A x <= b + tol`` (and the ball's ``||x - c|| <= R + tol``)
+from x itself; they return how many points were already inside.
 
 Each step costs O(m q + q^3) with q <= n active rows; the benchmark's 30-row polytope in 12
 dimensions, points far outside, takes ~10 steps per point.
@@ -35,13 +40,14 @@ Array = np.ndarray  # float64 unless the docstring says otherwise (numba ignores
 
 
 @njit
-def project_polytope(y: Array, r0: Array, A: Array, G: Array, tol: Array, max_iter: int, x_out: Array,
-                     ok_out: Array) -> None:
-    """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i}`` into ``x_out`` (N, n), given the
-    residuals ``r0 = A y - b`` (N, m), ``G = A A^T`` and ``tol`` (N,); ``ok_out`` (N,): the active set
-    converged with nonnegative multipliers (the caller checks ``A x <= b + tol``)."""
+def project_polytope(y: Array, b: Array, A: Array, G: Array, tol_rel: float, max_iter: int, x_out: Array,
+                     ok_out: Array) -> int:
+    """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i}`` (``b`` (N, m)) into ``x_out`` (N, n), given
+    ``G = A A^T``; ``ok_out`` (N,): certified (the active set converged with nonnegative multipliers and
+    ``A x <= b + tol``, ``tol = tol_rel (1 + max |y_i|)``). Returns the number of points already inside."""
     N, n = y.shape
     m = A.shape[0]
+    r0 = np.empty(m)
     s = np.empty(m)
     lam = np.empty(m)
     W = np.empty(n + 1, np.int64)  # active rows (at most n independent ones)
@@ -50,25 +56,30 @@ def project_polytope(y: Array, r0: Array, A: Array, G: Array, tol: Array, max_it
     r = np.empty(n + 1)
     w = np.empty(n + 1)
     act = np.zeros(m, np.bool_)  # membership of W
+    inside = 0
     for i in range(N):
-        s[:] = r0[i]
+        ti = _residuals(y[i], b[i], A, tol_rel, r0)
+        x_out[i, :] = y[i]
+        if _worst(r0) <= ti:
+            inside += 1
+            ok_out[i] = True
+            continue
+        s[:] = r0
         lam[:] = 0.0
         act[:] = False
-        q, ok = _active_set(s, lam, W, act, 0, GW, L, r, w, G, tol[i], max_iter)
-        x_out[i, :] = y[i]
-        if ok:
-            ok = _polish(r0[i], A, W, q, L, r, tol[i], x_out[i])
-            if not ok:
-                x_out[i, :] = y[i]
+        q, ok = _active_set(s, lam, W, act, 0, GW, L, r, w, G, ti, max_iter)
+        ok = ok and _polish(r0, A, W, q, L, r, ti, x_out[i]) and _feasible(x_out[i], b[i], A, ti)
+        if not ok:
+            x_out[i, :] = y[i]
         ok_out[i] = ok
+    return inside
 
 
 @njit
-def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array, radius: Array, tol: Array,
+def project_polytope_ball(y: Array, b: Array, A: Array, G: Array, center: Array, radius: Array, tol_rel: float,
                           max_iter: int, x_out: Array, ok_out: Array) -> None:
-    """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i, ||x - c_i|| <= R_i}`` into ``x_out``,
-    given ``r0 = A y - b`` (N, m), ``center`` (N, n) and ``radius`` (N,); ``ok_out`` as :func:`project_polytope`
-    (the caller checks ``A x <= b + tol`` and ``||x - c|| <= R + tol``).
+    """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i, ||x - c_i|| <= R_i}`` (``b`` (N, m), ``center``
+    (N, n), ``radius`` (N,)) into ``x_out``; ``ok_out`` as :func:`project_polytope`, and ``||x - c|| <= R + tol``.
 
     With the ball's multiplier mu the projection is the polytope's projection of ``z = c + theta (y - c)``,
     ``theta = 1 / (1 + mu)`` in (0, 1], and ``||x(theta) - c||`` grows with theta: theta = 1 when the
@@ -88,20 +99,22 @@ def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array
     r = np.empty(n + 1)
     w = np.empty(n + 1)
     act = np.zeros(m, np.bool_)
+    r0 = np.empty(m)  # A y - b
     Ad = np.empty(m)  # A (y - c)
     rz = np.empty(m)  # A z - b
     d = np.empty(n)
     e = np.empty(n)
     v = np.empty(n)
     for i in range(N):
-        c, R, ti = center[i], radius[i], tol[i]
+        c, R = center[i], radius[i]
+        ti = _residuals(y[i], b[i], A, tol_rel, r0)
         x = x_out[i]
         dn = _offset(y[i], c, A, d, Ad)
         # start where the ball alone would project y: z = c + R (y - c) / ||y - c|| (theta = 1 inside it)
         theta, lo, hi = (R / dn if dn > R else 1.0), 0.0, 1.0
         tried_one = False  # theta = 1 evaluated (then hi = 1 is a measured bound, not the default)
         for k in range(m):
-            rz[k] = r0[i, k] - (1.0 - theta) * Ad[k]  # A z - b for z = c + theta d = y - (1 - theta) d
+            rz[k] = r0[k] - (1.0 - theta) * Ad[k]  # A z - b for z = c + theta d = y - (1 - theta) d
         s[:] = rz
         lam[:] = 0.0
         act[:] = False
@@ -134,14 +147,61 @@ def project_polytope_ball(y: Array, r0: Array, A: Array, G: Array, center: Array
                 break
             theta = nxt
             for k in range(m):
-                rz[k] = r0[i, k] - (1.0 - theta) * Ad[k]  # A z - b for z = c + theta d = y - (1 - theta) d
+                rz[k] = r0[k] - (1.0 - theta) * Ad[k]  # A z - b for z = c + theta d = y - (1 - theta) d
             q = _warm(rz, W, act, q, GW, L, lam, s, r)
             q, ok = _active_set(s, lam, W, act, q, GW, L, r, w, G, ti, max_iter)
         else:
             ok = False
+        ok = ok and _in_ball(x, c, R, ti) and _feasible(x, b[i], A, ti)  # the certificate's primal half
         if not ok:
             x[:] = y[i]
         ok_out[i] = ok
+
+
+@njit
+def _residuals(y: Array, b: Array, A: Array, tol_rel: float, r0: Array) -> float:
+    """Writes ``r0 = A y - b`` (m,); returns the point's tolerance ``tol_rel (1 + max |y|)``."""
+    n, m = y.shape[0], A.shape[0]
+    big = 0.0
+    for j in range(n):
+        big = max(big, abs(y[j]))
+    for k in range(m):
+        acc = -b[k]
+        for j in range(n):
+            acc += A[k, j] * y[j]
+        r0[k] = acc
+    return tol_rel * (1.0 + big)
+
+
+@njit
+def _worst(r0: Array) -> float:
+    """The largest residual (-inf for no rows)."""
+    worst = -np.inf
+    for k in range(r0.shape[0]):
+        worst = max(worst, r0[k])
+    return worst
+
+
+@njit
+def _in_ball(x: Array, c: Array, R: float, tol: float) -> bool:
+    """``||x - c|| <= R + tol``."""
+    dist = 0.0
+    for j in range(x.shape[0]):
+        dist += (x[j] - c[j]) ** 2
+    return np.sqrt(dist) <= R + tol
+
+
+@njit
+def _feasible(x: Array, b: Array, A: Array, tol: float) -> bool:
+    """``A x <= b + tol`` row by row."""
+    n, m = x.shape[0], A.shape[0]
+    for k in range(m):
+        acc = -b[k]
+        for j in range(n):
+            acc += A[k, j] * x[j]
+        if acc > tol:
+            return False
+    return True
 
 
 @njit

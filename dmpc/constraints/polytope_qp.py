@@ -122,16 +122,14 @@ class PolytopeQP(MatrixSolver[_Const]):
         return self._solve_torch(y, b)
 
     def _solve_compiled(self, y: torch.Tensor, b: torch.Tensor,
-                        kernel: Callable[..., None]) -> tuple[torch.Tensor, torch.Tensor]:
-        yn, bn, tol = self._numpy_inputs(y, b)
-        r0 = yn @ self.A.T - bn  # A y - b: one GEMM for the batch
+                        kernel: Callable[..., int]) -> tuple[torch.Tensor, torch.Tensor]:
+        yn, bn = self._numpy_inputs(y, b)
         x, ok = np.empty_like(yn), np.empty(yn.shape[0], dtype=np.bool_)
-        kernel(yn, r0, self.A, self.gram, tol, self.step_budget, x, ok)
-        self._certify(x, ok, yn, bn, tol)
+        inside = kernel(yn, bn, self.A, self.gram, self.settings.tol, self.step_budget, x, ok)
         out, okt = torch.from_numpy(x), torch.from_numpy(ok)
-        inside = int((r0.max(-1, initial=-np.inf) <= tol).sum())
-        info = PolytopeInfo(inside=inside, certified=[int(ok.sum()) - inside])
-        if not ok.all():
+        n_ok = int(ok.sum())
+        info = PolytopeInfo(inside=inside, certified=[n_ok - inside])
+        if n_ok < ok.shape[0]:
             bad = torch.from_numpy(np.flatnonzero(~ok))
             xb, okb = self._solve_torch(y[bad], b[bad])
             out[bad], okt[bad] = xb, okb
@@ -152,14 +150,13 @@ class PolytopeQP(MatrixSolver[_Const]):
                   if self.settings.compiled and y.device.type == "cpu" else None)
         if kernel is None:
             return y.clone(), torch.zeros(y.shape[0], dtype=torch.bool, device=y.device)
-        yn, bn, tol = self._numpy_inputs(y, b)
+        yn, bn = self._numpy_inputs(y, b)
         cn = np.ascontiguousarray(center.detach().numpy(), dtype=np.float64)
         rn = np.ascontiguousarray(radius.detach().numpy(), dtype=np.float64).reshape(-1)
         x, ok = np.empty_like(yn), np.empty(yn.shape[0], dtype=np.bool_)
-        kernel(yn, yn @ self.A.T - bn, self.A, self.gram, cn, rn, tol, self.step_budget, x, ok)
-        ok &= np.linalg.norm(x - cn, axis=-1) <= rn + tol  # the ball's half of the certificate
-        self._certify(x, ok, yn, bn, tol)
-        self.info = PolytopeInfo(inside=0, certified=[int(ok.sum())], uncertified=int((~ok).sum()))
+        kernel(yn, bn, self.A, self.gram, cn, rn, self.settings.tol, self.step_budget, x, ok)
+        n_ok = int(ok.sum())
+        self.info = PolytopeInfo(inside=0, certified=[n_ok], uncertified=ok.shape[0] - n_ok)
         return torch.from_numpy(x), torch.from_numpy(ok)
 
     @functools.cached_property
@@ -172,17 +169,11 @@ class PolytopeQP(MatrixSolver[_Const]):
         """The compiled active-set method's steps per point: ``settings.max_steps``, else 4 m + 10."""
         return self.settings.max_steps or 4 * self.m + 10
 
-    def _numpy_inputs(self, y: torch.Tensor, b: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(points, bounds, per-point KKT tolerance) as float64 arrays for a compiled kernel."""
-        yn = np.ascontiguousarray(y.detach().numpy(), dtype=np.float64)
-        bn = np.ascontiguousarray(b.detach().numpy(), dtype=np.float64)
-        return yn, bn, self.settings.tol * (1.0 + np.abs(yn).max(-1, initial=0.0))
-
-    def _certify(self, x: np.ndarray, ok: np.ndarray, y: np.ndarray, b: np.ndarray, tol: np.ndarray) -> None:
-        """In place: ``ok`` also requires ``A x <= b + tol`` (the certificate's primal half, from x itself),
-        and every uncertified row of x goes back to its point."""
-        ok &= (x @ self.A.T - b).max(-1, initial=-np.inf) <= tol
-        x[~ok] = y[~ok]
+    @staticmethod
+    def _numpy_inputs(y: torch.Tensor, b: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """(points, bounds) as C-contiguous float64 arrays for a compiled kernel (views where they already are)."""
+        return (np.ascontiguousarray(y.detach().numpy(), dtype=np.float64),
+                np.ascontiguousarray(b.detach().numpy(), dtype=np.float64))
 
     def _solve_torch(self, y: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The batched torch programme (steps 1-4 of the module docstring), on any device."""
