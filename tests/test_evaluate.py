@@ -3,6 +3,7 @@ plan-execution consistency, weighted per-term contributions, the fields each ter
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -97,26 +98,43 @@ def test_contributions_by_hand() -> None:
     assert np.isclose(c["a"]["executed_weighted"], -1.0)
 
 
-class SlowPlanner(DynamicsPlanner):
-    """Takes ``delay`` seconds per plan after the first (a planner slower than its deadline)."""
+class HeldPlanner(DynamicsPlanner):
+    """Every plan after the first is held until ``release`` is set (at most ``timeout`` s): a planner
+    far slower than its deadline, released by the environment once the episode's last tick ran."""
 
-    def __init__(self, delay: float) -> None:
+    def __init__(self, timeout: float = 60.0) -> None:
         super().__init__((0.2, 0.0))
-        self.delay, self.calls = delay, 0
+        self.release = threading.Event()
+        self.timeout, self.calls, self.timed_out = timeout, 0, False
 
     def plan(self, *args: Any, **kwargs: Any) -> _Result:
-        import time
-
         self.calls += 1
-        if self.calls > 1:
-            time.sleep(self.delay)
+        if self.calls > 1 and not self.release.wait(self.timeout):
+            self.timed_out = True
         return super().plan(*args, **kwargs)
 
 
+class CountingEnv:
+    """The wrapped env, setting ``event`` at its ``ticks``-th step."""
+
+    def __init__(self, env: Any, ticks: int, event: threading.Event) -> None:
+        self._env, self._ticks, self._event, self.steps = env, ticks, event, 0
+
+    def step(self, *args: Any, **kwargs: Any) -> Any:
+        out = self._env.step(*args, **kwargs)
+        self.steps += 1
+        if self.steps >= self._ticks:
+            self._event.set()
+        return out
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+
 def test_the_realtime_clock_never_waits_on_a_slow_planner(tmp_path: Path) -> None:
-    """Plans take 1.5 s against a 0.3 s budget (D dt): deadlines are missed and the buffer runs out (stale
-    ticks), yet the control loop keeps its 0.1 s period (a loop that waited would need >= 5 s for the
-    20 ticks and two late plans); the misses are counted in the summary."""
+    """No plan after the first returns before the episode's 20th tick has run: a control loop that waited
+    on a plan would never get there (the planner would time out). Deadlines are missed, the buffer runs
+    out (stale ticks), the misses are counted, and the clock is real time (20 ticks of 0.1 s)."""
     import time
 
     task_file = tmp_path / "rt.yaml"
@@ -126,11 +144,19 @@ def test_the_realtime_clock_never_waits_on_a_slow_planner(tmp_path: Path) -> Non
                          "run: {clock: realtime, episodes: 1, seconds: 2.0, live: false}\n")
     task = load_task(task_file)
     layout = point_mass_layout()
-    p = Planner(sampler=SlowPlanner(1.5), objective=task.build_objective(layout, 12, 0.1),  # type: ignore[arg-type]
+    held = HeldPlanner()
+    p = Planner(sampler=held, objective=task.build_objective(layout, 12, 0.1),  # type: ignore[arg-type]
                 layout=layout, horizon=11, dt=0.1, device=torch.device("cpu"))
+    envs: list[CountingEnv] = []
+
+    def make_env(cfg: Any) -> CountingEnv:
+        envs.append(CountingEnv(robots.make("point_mass", cfg), 20, held.release))
+        return envs[-1]
+
     t0 = time.perf_counter()
-    summary = run_episodes(task, p, tmp_path / "out", env_factory=lambda cfg: robots.make("point_mass", cfg))
+    summary = run_episodes(task, p, tmp_path / "out", env_factory=make_env)
     wall = time.perf_counter() - t0
+    assert not held.timed_out and held.calls >= 2 and envs[0].steps >= 20  # released by the 20th tick
     assert summary.clock == "realtime" and summary.deadline_misses >= 1 and summary.stale_ticks >= 1
-    assert 1.9 < wall < 4.0
+    assert wall > 1.9  # real time: 20 ticks of 0.1 s
     assert (tmp_path / "out" / "latency.png").stat().st_size > 0
