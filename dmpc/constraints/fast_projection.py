@@ -105,6 +105,7 @@ class _Group:
 
     def __post_init__(self) -> None:
         self._cache: dict[tuple[str, str], torch.Tensor] = {}
+        self._instances: dict[tuple[str, str, int], torch.Tensor] = {}
 
     def tensor(self, name: str, device: torch.device) -> torch.Tensor:
         """The array attribute ``name`` on ``device`` (entries as long, the rest float64), cached."""
@@ -150,12 +151,16 @@ class _AdmmGroup(_Group):
     radius: np.ndarray | None = None
 
     def per_instance(self, name: str, B: int, device: torch.device) -> torch.Tensor | None:
-        """The (C, k) array ``name`` repeated for B candidates, (B * C, k): one row per solver instance."""
+        """The (C, k) array ``name`` repeated for B candidates, (B * C, k): one row per solver instance
+        (cached per batch size: the arrays never change, and a plan projects the same B every step)."""
         if getattr(self, name) is None:
             return None
-        t = self.tensor(name, device)
-        C, k = t.shape
-        return t.expand(B, C, k).reshape(B * C, k)
+        key = (name, str(device), B)
+        if key not in self._instances:
+            t = self.tensor(name, device)
+            C, k = t.shape
+            self._instances[key] = t.expand(B, C, k).reshape(B * C, k)
+        return self._instances[key]
 
     def solve(self, y: torch.Tensor) -> torch.Tensor:
         assert self.engine is not None
