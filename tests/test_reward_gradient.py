@@ -139,3 +139,33 @@ def test_a_recorded_graph_keeps_the_recorded_operators_and_their_rounding() -> N
     graph = record_graph(fn, (x, w, b))
     for _ in range(4):  # the profiling executor rewrites a graph after its first runs
         assert torch.equal(graph(x, w, b)[0], fn(x, w, b)[0])
+
+
+@pytest.mark.parametrize("trace", [False, True])
+@pytest.mark.parametrize("per_term", [True, False])
+def test_a_weight_zero_term_is_not_evaluated_by_guidance_but_still_reported(trace: bool, per_term: bool) -> None:
+    """Guidance differentiates the nonzero-weight terms only (a scheduled neural term at weight 0 would cost a
+    model forward per call); the gradients equal those without the term, and evaluating the reward still
+    reports it."""
+    calls = {"n": 0}
+
+    def counted(traj: Trajectory) -> torch.Tensor:
+        calls["n"] += 1
+        return traj.data[..., 0].mean(-1)
+
+    base = composite(["tracking", "energy"])
+    with_zero = CompositeReward([*base._entries, ("later", 0.0, counted)])
+    grad, ref = RewardGradient(go2_layout(), 0.02, trace=trace), RewardGradient(go2_layout(), 0.02)
+    for i in range(CHECKED_CALLS + 2):
+        x = tau(seed=i)
+        parts = grad(with_zero, x, per_term)
+        assert [s for s, _ in parts] == [s for s, _ in ref(base, x, per_term)]
+        for (_, a), (_, b) in zip(parts, ref(base, x, per_term), strict=True):
+            assert torch.equal(a, b) if not trace else float((a - b).abs().max()) <= 1e-5 * (1 + float(b.abs().max()))
+    assert calls["n"] == 0
+    out = with_zero(Trajectory(tau(), go2_layout(), 0.02))
+    assert calls["n"] == 1 and "later" in out.terms
+    with_zero.set_weights({"later": 1.0})  # switched on: now it is guided
+    grad(with_zero, tau(), per_term)
+    assert calls["n"] >= 2
+    assert with_zero.active() is with_zero and CompositeReward([("z", 0.0, counted)]).active().names == ["z"]

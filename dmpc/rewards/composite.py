@@ -175,6 +175,14 @@ class CompositeReward:
     def __len__(self) -> int:
         return len(self._entries)
 
+    def active(self) -> CompositeReward:
+        """The terms with a nonzero weight, what guidance differentiates (a weight-0 term, e.g. one a weight
+        schedule switches on later, is only reported); ``self`` when every weight is nonzero, or none is."""
+        live = [e for e in self._entries if e[1] != 0.0]
+        if len(live) in (0, len(self._entries)):
+            return self
+        return CompositeReward(live, check_finite=self.check_finite)
+
     def __call__(self, traj: Trajectory) -> RewardResult:
         batch = traj.batch
         values: dict[str, torch.Tensor] = {}

@@ -106,8 +106,12 @@ class RewardGradient:
 
     def _values(self, reward: RewardFn, tau: torch.Tensor, per_term: bool, names: list[str | None] | None = None,
                 k: torch.Tensor | None = None) -> tuple[list[str | None], list[float], list[torch.Tensor]]:
-        """(names, shares, values (B,)) of the parts at ``tau`` (noise level ``k``); the names fixed when given."""
-        out = reward(Trajectory(tau, self.layout, self.dt, k))
+        """(names, shares, values (B,)) of the parts at ``tau`` (noise level ``k``); the names fixed when given.
+
+        A reward with ``active()`` (a composite) is evaluated on its nonzero-weight terms only: a weight-0
+        term adds nothing to any part, and a neural one would cost a model forward per call."""
+        active = getattr(reward, "active", None)
+        out = (active() if callable(active) else reward)(Trajectory(tau, self.layout, self.dt, k))
         weights = self._weights(out, per_term)
         if weights is None:
             return [None], [1.0], [out.total]
