@@ -58,6 +58,7 @@ which stays fixed afterwards.
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import math
 import time
@@ -683,13 +684,17 @@ class _Finetune:
     def _in_range(self, ws: WindowSet) -> WindowSet:
         return windows_in_range(ws, self.wrapper.normalizer, self.cfg.max_normalized)
 
+    @functools.cached_property
+    def _data_episode_advantage(self) -> list[WindowSet]:
+        """The datasets' windows with their episode advantages: fixed windows and returns, so computed once."""
+        return [episode_advantage(d, self.cfg.fall_penalty) for d in self.data]
+
     def _weighted(self, windows: WindowSet) -> tuple[WindowSet, list[WindowSet]]:
         """The replay windows and the datasets' with the returns the training weights are made of
         (advantages over their episode with ``episode_baseline``, over shared command cells with
         ``command_bins``, else as scored)."""
         if self.cfg.episode_baseline:
-            penalty = self.cfg.fall_penalty
-            return episode_advantage(windows, penalty), [episode_advantage(d, penalty) for d in self.data]
+            return episode_advantage(windows, self.cfg.fall_penalty), self._data_episode_advantage
         if not self.cfg.command_bins:
             return windows, self.data
         buffer, *data = command_advantage([windows, *self.data], self.layout, self.cfg.command_bins)
