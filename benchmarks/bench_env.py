@@ -1,11 +1,13 @@
 """Benchmark Go2 env throughput: single env and batched (Go2VecEnv), plus the raw-physics question
 "plain loop over MjData vs mujoco.rollout" for the PD-in-Python substep loop.
 
-    python benchmarks/bench_env.py                # default: 2000 steps single, N = 1, 8, 32, 3 repeats
+    python benchmarks/bench_env.py                # default: 2000 steps single, N = 1, 8, 32, 128, 3 repeats
     python benchmarks/bench_env.py --steps 500 --repeats 1
 
 Env steps are 50 Hz control steps (4 physics substeps of 5 ms each, PD recomputed every substep).
 Actions are small random offsets so the robot stands and shuffles without falling.
+``physics share`` is the time 4 bare ``mj_step`` calls take (measured in the same run, one MjData of the
+standing robot) over the time of one env step: 1.0 would be an env with no Python cost at all.
 """
 
 from __future__ import annotations
@@ -36,8 +38,20 @@ def bench_single(steps: int, **cfg: object) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def bench_vec(num_envs: int, steps: int) -> float:
-    vec = Go2VecEnv(num_envs, seed=0)
+def bench_mj_step(substeps: int) -> float:
+    """Bare ``mj_step`` calls per second on one MjData of the standing robot (zero control)."""
+    m = build_model(Go2Config())
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    mujoco.mj_forward(m, d)
+    t0 = time.perf_counter()
+    for _ in range(substeps):
+        mujoco.mj_step(m, d)
+    return substeps / (time.perf_counter() - t0)
+
+
+def bench_vec(num_envs: int, steps: int, **cfg: object) -> float:
+    vec = Go2VecEnv(num_envs, seed=0, **cfg)
     vec.reset()
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
@@ -96,8 +110,10 @@ def main() -> None:
 
     print(f"(median of {args.repeats} runs; the machine is shared, so single runs vary by up to ~2x)\n")
 
-    print("| case | env steps/s | sim s / wall s |")
-    print("|---|---|---|")
+    mj = med(lambda: bench_mj_step(4 * args.steps))
+    print(f"bare mj_step: {mj:,.0f} substeps/s ({1e6 / mj:.1f} us); 4 per env step: <= {mj / 4:,.0f} env steps/s\n")
+    print("| case | env steps/s | sim s / wall s | physics share |")
+    print("|---|---|---|---|")
     for label, cfg in [
         ("Go2Env flat", {}),
         ("Go2Env flat, latency 20 ms", {"latency_s": 0.02}),
@@ -105,11 +121,12 @@ def main() -> None:
         ("Go2Env flat, randomization on", {"randomization": {"enabled": True}}),
     ]:
         sps = med(lambda cfg=cfg: bench_single(args.steps, **cfg))
-        print(f"| {label} | {sps:,.0f} | {sps * 0.02:,.0f} |")
-    for n in (1, 8, 32):
+        print(f"| {label} | {sps:,.0f} | {sps * 0.02:,.0f} | {4 * sps / mj:.2f} |")
+    for n, label, cfg in [(1, "", {}), (8, "", {}), (32, "", {}), (128, "", {}),
+                          (32, ", randomization on", {"randomization": {"enabled": True}})]:
         steps = max(args.steps // n, 20)
-        sps = med(lambda n=n, steps=steps: bench_vec(n, steps))
-        print(f"| Go2VecEnv N={n} (total over envs) | {sps:,.0f} | {sps * 0.02:,.0f} |")
+        sps = med(lambda n=n, steps=steps, cfg=cfg: bench_vec(n, steps, **cfg))
+        print(f"| Go2VecEnv N={n}{label} (total over envs) | {sps:,.0f} | {sps * 0.02:,.0f} | {4 * sps / mj:.2f} |")
 
     print("\nraw physics, PD + mj_step per 5 ms substep, 32 models (substeps/s):")
     print("| plain loop | mujoco.rollout nthread=1 | mujoco.rollout nthread=2 |")

@@ -13,7 +13,7 @@ import dmpc.robots
 from dmpc.errors import DmpcError
 from dmpc.robots.go2 import constants as C
 from dmpc.robots.go2 import randomization as R
-from dmpc.robots.go2.env import Go2Config, Go2Env, PushConfig
+from dmpc.robots.go2.env import Go2Config, Go2Env, Go2VecEnv, PushConfig
 from dmpc.robots.go2.randomization import FRICTION_FLOOR, RandomizationConfig
 
 ROBOTS = ["go2"]  # Go2-specific checks; tests/test_robots.py runs the generic ones over every robot
@@ -89,6 +89,61 @@ def test_vec_env_shapes_and_autoreset(robot: str) -> None:
     assert np.all(infos["time"] == 0.0)  # already reset for the next episode
     with pytest.raises(DmpcError, match="actions"):
         vec.step(np.zeros((2, 12)))
+
+
+def _assert_same(a: object, b: object, path: str = "") -> None:
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), path
+        for k in a:
+            _assert_same(a[k], b[k], f"{path}.{k}")
+        return
+    if isinstance(a, tuple):
+        for j, (u, v) in enumerate(zip(a, b, strict=True)):
+            _assert_same(u, v, f"{path}[{j}]")
+        return
+    x, y = np.asarray(a), np.asarray(b)
+    assert x.dtype == y.dtype and x.shape == y.shape, (path, x.dtype, y.dtype, x.shape, y.shape)
+    assert np.array_equal(x, y, equal_nan=True), (path, x, y)
+
+
+@pytest.mark.parametrize("cfg", [
+    {"randomization": {"enabled": True}, "command": {"mode": "random"}, "push": {"times_s": [0.3], "speed": 0.8}},
+    {"min_base_height": 0.0, "max_tilt": 3.14, "terminate_on_contact": False, "terrain": "rough"},
+    {"impact": {"angle_deg": 60.0, "time_s": 0.6}, "fall_criterion": "base_contact"},
+], ids=["dr-push-latency", "flailing-base-contact", "impact"])
+def test_vec_env_equals_each_env_stepped_alone(cfg: dict) -> None:
+    """Go2VecEnv steps its envs as one batch (step_envs): every output, info key and the autoreset equal
+    those of the same envs stepped one by one, bit for bit -- through randomization, latency, pushes,
+    falls, trunk contacts (their force) and the pendulum."""
+    n, seed = 4, 3
+    cfg = dict(cfg, episode_length_s=1.2)
+    vec = Go2VecEnv(n, cfg, seed=seed)
+    alone = [Go2Env(cfg) for _ in range(n)]
+    obs, infos = vec.reset()
+    for i, env in enumerate(alone):
+        o, info = env.reset(seed=seed + i)
+        _assert_same(obs[i], o)
+        _assert_same({k: {kk: vv[i] for kk, vv in v.items()} if k == "domain" else v[i] for k, v in infos.items()}, info)
+    rng = np.random.default_rng(0)
+    contacts = resets = 0
+    for t in range(80):
+        actions = (0.2 if t % 40 < 25 else 4.0) * rng.standard_normal((n, 12))
+        obs, rew, term, trunc, infos = vec.step(actions)
+        for i, env in enumerate(alone):
+            o, r, te, tr, info = env.step(actions[i])
+            contacts += info["base_contact_force"] > 0
+            if te or tr:
+                _assert_same(infos["final_obs"][i], o)
+                _assert_same(infos["final_state"][i], info["state"])
+                o, info = env.reset()
+                resets += 1
+            _assert_same((obs[i], rew[i], term[i], trunc[i]), (o, np.float64(r), np.bool_(te), np.bool_(tr)))
+            row = {k: {kk: vv[i] for kk, vv in v.items()} if k == "domain" else v[i]
+                   for k, v in infos.items() if k not in ("final_obs", "final_state", "_final")}
+            _assert_same(row, info, f"step {t} env {i}")
+    assert resets > 0  # the autoreset path ran
+    if cfg.get("terminate_on_contact") is False:
+        assert contacts > 0  # and the trunk-contact force
 
 
 # -- Go2 specifics ---------------------------------------------------------------------------------

@@ -49,6 +49,7 @@ A dataset row for step t is ``concat(info_t["state"], a_t)`` where ``a_t`` is th
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import gymnasium
@@ -176,6 +177,44 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+# _quat_to_mat's nine entries as 1 - 2 (p_i + s p_j) on the diagonal and 2 (p_i + s p_j) off it, with
+# p = the products w w .. z z of the quaternion's components (x - y is x + (-y) in IEEE arithmetic)
+_PAIRS = np.array([(1, 1), (2, 2), (3, 3), (1, 2), (1, 3), (2, 3), (0, 1), (0, 2), (0, 3)])  # xx .. wz below
+_XX, _YY, _ZZ, _XY, _XZ, _YZ, _WX, _WY, _WZ = range(9)
+_ENTRY_I = np.array([_YY, _XY, _XZ, _XY, _XX, _YZ, _XZ, _YZ, _XX])
+_ENTRY_J = np.array([_ZZ, _WZ, _WY, _WZ, _ZZ, _WX, _WY, _WX, _YY])
+_ENTRY_S = np.array([1.0, -1.0, 1.0, 1.0, 1.0, -1.0, -1.0, 1.0, 1.0])
+_DIAG = np.array([True, False, False, False, True, False, False, False, True])
+
+
+def _quat_to_mats(q: np.ndarray) -> np.ndarray:
+    """(E, 3, 3) body-to-world rotations of the (E, 4) unit quaternions (w x y z); the same arithmetic,
+    so the same bits, as :func:`_quat_to_mat` row by row."""
+    p = q[:, _PAIRS[:, 0]] * q[:, _PAIRS[:, 1]]
+    m = 2 * (p[:, _ENTRY_I] + _ENTRY_S * p[:, _ENTRY_J])
+    return np.where(_DIAG, 1 - m, m).reshape(-1, 3, 3)
+
+
+def _to_body(rot: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(E, 3) world vectors ``v`` in the body frames ``rot`` (E, 3, 3): ``rot[e].T @ v[e]``."""
+    return np.matmul(rot.transpose(0, 2, 1), v[:, :, None])[:, :, 0]
+
+
+def _proprio_rows(qpos: np.ndarray, qvel: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """(E, 33) (angular velocity, projected gravity, q, qdot, body-frame linear velocity) of the states
+    ``qpos`` (E, nq), ``qvel`` (E, nv) with base rotations ``rot`` (E, 3, 3): the latency ring buffer's rows."""
+    w, x, y, z = qpos[:, 3], qpos[:, 4], qpos[:, 5], qpos[:, 6]
+    row = np.empty((qpos.shape[0], 33))
+    row[:, 0:3] = qvel[:, 3:6]
+    row[:, 3] = -2.0 * (x * z - w * y)
+    row[:, 4] = -2.0 * (y * z + w * x)
+    row[:, 5] = -(1.0 - 2.0 * (x * x + y * y))
+    row[:, 6:18] = qpos[:, 7:19]
+    row[:, 18:30] = qvel[:, 6:18]
+    row[:, 30:33] = _to_body(rot, qvel[:, 0:3])
+    return row
 
 
 # ------------------------------------------------------------------------------------------------
@@ -308,63 +347,20 @@ class Go2Env(gymnasium.Env):
         self._torque = np.zeros(12)
         self._power = 0.0
         self._delay = int(round(self.params.latency_s / cfg.sim_dt))
+        qpos, qvel = _gather([self])
         self._buf = np.zeros((self._delay + 1, 33))
-        self._write_proprio(self._buf[0])
-        self._buf[1:] = self._buf[0]
+        self._buf[:] = _proprio_rows(qpos, qvel, _quat_to_mats(qpos[:, 3:7]))[0]
         self._buf_ptr = 0
         self._needs_reset = False
-        return self._obs(), self._info(np.zeros(12))
+        obs, delayed = _observations([self])
+        info = _info_batch([self], np.zeros((1, 12)), qpos, qvel, _quat_to_mats(qpos[:, 3:7]), delayed,
+                           self.params.as_dict())
+        return obs[0], _unstack(info)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if self._needs_reset:
-            raise DmpcError("Go2Env.step: call reset() first (the episode has not started or has ended)")
-        cfg, m, d = self.config, self.model, self.data
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(12), -cfg.action_clip, cfg.action_clip)
-        if not np.all(np.isfinite(a)):
-            raise DmpcError("Go2Env.step: action contains NaN or inf")
-        target = C.NOMINAL_Q + cfg.action_scale * a
-        gain = self.params.motor_strength
-        kp_t, kd_g = gain * cfg.kp, gain * cfg.kd
-        lo, hi = -self._limits, self._limits
-        qpos, qvel, ctrl = d.qpos, d.qvel, d.ctrl
-        torque_sum = np.zeros(12)
-        power_sum = 0.0
-        push_times = cfg.push.times_s
-        buffered = self._delay > 0
-        impact = self._imp_state if cfg.impact is not None and not self._imp_state["done"] else None
-        for _ in range(self._decimation):
-            if self._push_next < len(push_times) and d.time >= push_times[self._push_next] - 1e-9:
-                self._apply_push()
-                self._push_next += 1
-            if impact is not None:
-                self._impact_before_substep()
-            qd = qvel[6:18]
-            tau = np.minimum(np.maximum(kp_t * (target - qpos[7:19]) - kd_g * qd, lo), hi)
-            ctrl[:] = tau
-            torque_sum += tau
-            power_sum += float(np.dot(np.abs(tau), np.abs(qd)))
-            mujoco.mj_step(m, d)
-            if impact is not None:
-                self._impact_after_substep()
-            if buffered:
-                self._buf_ptr = (self._buf_ptr + 1) % self._buf.shape[0]
-                self._write_proprio(self._buf[self._buf_ptr])
-        if not buffered:
-            self._write_proprio(self._buf[0])
-        self._torque = torque_sum / self._decimation
-        self._power = power_sum / self._decimation
-        self._prev_action = a
-        self._steps += 1
-        mujoco.mj_kinematics(m, d)
-        self._update_command()
-
-        obs = self._obs()
-        info = self._info(a)
-        terminated = bool(info["fall_strict"] if cfg.fall_criterion == "strict" else info["fall_base_contact"])
-        truncated = (not terminated) and self._steps >= cfg.max_steps
-        reward = 0.0 if terminated else self._reward(info)
-        self._needs_reset = terminated or truncated
-        return obs, reward, terminated, truncated, info
+        a = np.asarray(action, dtype=np.float64).reshape(1, 12)
+        obs, reward, terminated, truncated, info = step_envs([self], a, self.params.as_dict())
+        return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), _unstack(info)
 
     # -- internals -------------------------------------------------------------------------------
     def _update_command(self) -> None:
@@ -441,125 +437,219 @@ class Go2Env(gymnasium.Env):
             m.geom_conaffinity[self._imp_geom] = 0  # one strike per episode
             st["done"] = True
 
-    def _rot(self) -> np.ndarray:
-        return _quat_to_mat(self.data.qpos[3:7])
-
-    def _write_proprio(self, row: np.ndarray) -> None:
-        """Write (angular velocity, projected gravity, q, qdot, body-frame linear velocity) of the current
-        state into ``row`` (33,)."""
-        d = self.data
-        w, x, y, z = d.qpos[3:7]
-        row[0:3] = d.qvel[3:6]
-        row[3] = -2.0 * (x * z - w * y)
-        row[4] = -2.0 * (y * z + w * x)
-        row[5] = -(1.0 - 2.0 * (x * x + y * y))
-        row[6:18] = d.qpos[7:19]
-        row[18:30] = d.qvel[6:18]
-        row[30:33] = _quat_to_mat(d.qpos[3:7]).T @ d.qvel[0:3]
-
-    def _observed_state(self, state: np.ndarray) -> np.ndarray:
-        """(48,) the planner state as the delayed observation gives it: ``state`` (a copy) without latency;
-        else its linear and angular velocity, gravity, q and qdot from ``latency_s`` ago (the command
-        and the previous action are current, as in the observation)."""
-        if self._delay == 0:
-            return state.copy()
-        delayed = self._delayed()
-        return np.concatenate([delayed[30:33], delayed[0:6], self._command, delayed[6:30], self._prev_action])
-
     def _delayed(self) -> np.ndarray:
-        """(33,) the proprioceptive row written ``latency_s`` ago (:meth:`_write_proprio`'s order)."""
+        """(33,) the proprioceptive row written ``latency_s`` ago (:func:`_proprio_rows`' order)."""
         return self._buf[(self._buf_ptr - self._delay) % self._buf.shape[0]]
-
-    def _obs(self) -> np.ndarray:
-        delayed = self._delayed()
-        return np.concatenate(
-            [delayed[0:3], delayed[3:6], self._command, delayed[6:18], delayed[18:30], self._prev_action]
-        ).astype(np.float32)
 
     def _ground_height(self, point: np.ndarray) -> float:
         dist = mujoco.mj_ray(self.model, self.data, point, np.array([0.0, 0.0, -1.0]), self._ray_group, 1, -1,
                              self._ray_geomid)
         return float(point[2] - dist) if dist >= 0 else 0.0
 
-    def _contacts(self) -> tuple[np.ndarray, bool, float]:
-        """Feet in ground contact (4,), whether a strict-fall geom touches the ground, and the norm (N)
-        of the net ground force on the trunk body."""
-        m, d = self.model, self.data
-        feet = np.zeros(4, dtype=bool)
-        if d.ncon == 0:
-            return feet, False, 0.0
-        g = d.contact.geom[: d.ncon]
-        g1, g2 = g[:, 0], g[:, 1]
-        on_ground = self._is_ground[g1] | self._is_ground[g2]
-        other_all = np.where(self._is_ground[g1], g2, g1)
-        other = other_all[on_ground]
-        idx = self._foot_of_geom[other]
-        feet[idx[idx >= 0]] = True
-        base_force = 0.0
-        base_idx = np.flatnonzero(on_ground & self._is_base[other_all])
-        if base_idx.size:
-            net = np.zeros(3)
-            for k in base_idx:
-                mujoco.mj_contactForce(m, d, int(k), self._force6)
-                f = d.contact.frame[k].reshape(3, 3).T @ self._force6[:3]  # contact frame -> world
-                net += f if self._is_ground[g2[k]] else -f  # same sign for every contact: the norm counts
-            base_force = float(np.linalg.norm(net))
-        return feet, bool(self._is_fall[other].any()), base_force
+# ------------------------------------------------------------------------------------------------
+# the step, for E envs at once (Go2Env.step is E = 1)
 
-    def _info(self, action: np.ndarray) -> dict[str, Any]:
-        cfg, d = self.config, self.data
-        rot = self._rot()
-        lin_b = rot.T @ d.qvel[0:3]
-        ang_b = d.qvel[3:6].copy()
-        grav = -rot[2, :]
-        q, qd = d.qpos[7:19].copy(), d.qvel[6:18].copy()
-        state = np.concatenate([lin_b, ang_b, grav, self._command, q, qd, self._prev_action])
-        feet, fall_contact, base_force = self._contacts()
-        base = d.qpos[0:3].copy()
-        height = float(base[2] - self._ground_height(base))
-        finite = bool(np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
-        strict = (not finite or height < cfg.min_base_height or grav[2] > -math.cos(cfg.max_tilt)
-                  or (cfg.terminate_on_contact and fall_contact))
-        base_contact = base_force > C.BASE_CONTACT_FORCE
-        roll = math.atan2(rot[2, 1], rot[2, 2])
-        pitch = math.asin(max(-1.0, min(1.0, -rot[2, 0])))
-        upside = max(abs(roll), abs(pitch)) > C.BASE_CONTACT_MAX_ROLL
-        info = {
-            "state": state,
-            "observed_state": self._observed_state(state),
-            "action": np.array(action, dtype=np.float64),
-            "base_height": height,
-            "base_pos": base,
-            "base_quat": d.qpos[3:7].copy(),
-            "base_lin_vel": lin_b,
-            "base_ang_vel": ang_b,
-            "joint_torque": self._torque.copy(),
-            "foot_pos": d.site_xpos[self._foot_sites].copy(),
-            "foot_contact": feet,
-            "mech_power": float(self._power),
-            "command": self._command.copy(),
-            "time": float(d.time),
-            "domain": self.params.as_dict(),
-            "base_mass": float(self.model.body_mass[self._trunk]),
-            "fall_strict": bool(strict),
-            "base_contact": bool(base_contact),
-            "base_contact_force": base_force,
-            "fall_base_contact": bool(not finite or base_contact or upside),
-        }
-        if cfg.impact is not None:
-            st = self._imp_state
-            info["impact_released"] = bool(st["released"])
-            info["impact_struck"] = bool(st["struck"])
-            info["impact_bob_speed"] = abs(float(d.qvel[self._imp_qvel])) * cfg.impact.length
-            info["impact_strike_speed"] = float(st["strike_speed"])
-        return info
+_SCALARS: dict[str, type] = {
+    "base_height": float, "mech_power": float, "time": float, "base_mass": float, "base_contact_force": float,
+    "fall_strict": bool, "base_contact": bool, "fall_base_contact": bool, "impact_released": bool,
+    "impact_struck": bool, "impact_bob_speed": float, "impact_strike_speed": float,
+}
 
-    def _reward(self, info: dict[str, Any]) -> float:
-        cfg = self.config
-        v, w, c = info["base_lin_vel"], info["base_ang_vel"], self._command
-        lin = math.exp(-float(((v[:2] - c[:2]) ** 2).sum()) / cfg.tracking_sigma)
-        yaw = math.exp(-float((w[2] - c[2]) ** 2) / cfg.tracking_sigma)
-        return cfg.reward_lin * lin + cfg.reward_yaw * yaw + cfg.reward_alive
+
+def _unstack(info: dict[str, Any]) -> dict[str, Any]:
+    """The one env's info of a batch of one (scalars as Python floats and bools)."""
+    return {k: v if k == "domain" else _SCALARS[k](v[0]) if k in _SCALARS else v[0] for k, v in info.items()}
+
+
+def _gather(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray]:
+    """(E, nq) positions and (E, nv) velocities of the envs' MuJoCo data (copies)."""
+    qpos = np.array([env.data.qpos for env in envs])
+    return qpos, np.array([env.data.qvel for env in envs])
+
+
+def _observations(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray]:
+    """(E, 45) float32 observations and the (E, 33) delayed proprioceptive rows they come from."""
+    delayed = np.array([env._delayed() for env in envs])
+    cmd, prev = np.array([env._command for env in envs]), np.array([env._prev_action for env in envs])
+    return np.concatenate([delayed[:, 0:6], cmd, delayed[:, 6:30], prev], axis=1).astype(np.float32), delayed
+
+
+def _contacts(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Feet in ground contact (E, 4), whether a strict-fall geom touches the ground (E,), and the norm
+    (N) of the net ground force on the trunk body (E,); all envs' contacts classified at once."""
+    n = len(envs)
+    feet, fall, base_force = np.zeros((n, 4), dtype=bool), np.zeros(n, dtype=bool), np.zeros(n)
+    counts = [env.data.ncon for env in envs]
+    if not any(counts):
+        return feet, fall, base_force
+    ref = envs[0]  # one config: the same geom ids in every env
+    g = np.concatenate([env.data.contact.geom[:c] for env, c in zip(envs, counts, strict=True) if c])
+    owner = np.repeat(np.arange(n), counts)
+    g1, g2 = g[:, 0], g[:, 1]
+    ground1 = ref._is_ground[g1]
+    on_ground = ground1 | ref._is_ground[g2]
+    other_all = np.where(ground1, g2, g1)
+    other, who = other_all[on_ground], owner[on_ground]
+    foot = ref._foot_of_geom[other]
+    feet[who[foot >= 0], foot[foot >= 0]] = True
+    fall[who[ref._is_fall[other]]] = True
+    base = np.flatnonzero(on_ground & ref._is_base[other_all])
+    if base.size:
+        start = np.cumsum([0, *counts])
+        for e in np.unique(owner[base]):
+            env, net = envs[e], np.zeros(3)
+            m, d = env.model, env.data
+            for k in base[owner[base] == e] - start[e]:
+                mujoco.mj_contactForce(m, d, int(k), env._force6)
+                f = d.contact.frame[k].reshape(3, 3).T @ env._force6[:3]  # contact frame -> world
+                net += f if ref._is_ground[d.contact.geom[k, 1]] else -f  # same sign for every contact
+            base_force[e] = float(np.linalg.norm(net))
+    return feet, fall, base_force
+
+
+def _info_batch(envs: Sequence[Go2Env], actions: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, rot: np.ndarray,
+                delayed: np.ndarray, domain: Any) -> dict[str, Any]:
+    """The info of every env (the module docstring's keys) as (E, ...) arrays, from their current state
+    ``qpos`` / ``qvel`` (as :func:`_gather` gives it; base rotations ``rot``) and ``delayed`` rows;
+    ``domain`` is put in as given."""
+    cfg = envs[0].config
+    lin_b, ang_b, grav = _to_body(rot, qvel[:, 0:3]), qvel[:, 3:6].copy(), -rot[:, 2, :]
+    cmd, prev = np.array([env._command for env in envs]), np.array([env._prev_action for env in envs])
+    state = np.concatenate([lin_b, ang_b, grav, cmd, qpos[:, 7:19], qvel[:, 6:18], prev], axis=1)
+    observed = np.concatenate([delayed[:, 30:33], delayed[:, 0:6], cmd, delayed[:, 6:30], prev], axis=1)
+    for i, env in enumerate(envs):
+        if env._delay == 0:
+            observed[i] = state[i]
+    feet, fall_contact, base_force = _contacts(envs)
+    base = qpos[:, 0:3].copy()
+    height = base[:, 2] - np.array([env._ground_height(base[i]) for i, env in enumerate(envs)])
+    finite = np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1)
+    strict = ~finite | (height < cfg.min_base_height) | (grav[:, 2] > -math.cos(cfg.max_tilt))
+    if cfg.terminate_on_contact:
+        strict |= fall_contact
+    upside = np.array([
+        max(abs(math.atan2(r[2, 1], r[2, 2])), abs(math.asin(max(-1.0, min(1.0, -r[2, 0]))))) > C.BASE_CONTACT_MAX_ROLL
+        for r in rot
+    ])
+    base_contact = base_force > C.BASE_CONTACT_FORCE
+    info = {
+        "state": state,
+        "observed_state": observed,
+        "action": np.array(actions, dtype=np.float64),
+        "base_height": height,
+        "base_pos": base,
+        "base_quat": qpos[:, 3:7].copy(),
+        "base_lin_vel": lin_b,
+        "base_ang_vel": ang_b,
+        "joint_torque": np.array([env._torque for env in envs]),
+        "foot_pos": np.array([env.data.site_xpos[env._foot_sites] for env in envs]),
+        "foot_contact": feet,
+        "mech_power": np.array([env._power for env in envs], dtype=np.float64),
+        "command": cmd,
+        "time": np.array([env.data.time for env in envs]),
+        "domain": domain,
+        "base_mass": np.array([env.model.body_mass[env._trunk] for env in envs]),
+        "fall_strict": strict,
+        "base_contact": base_contact,
+        "base_contact_force": base_force,
+        "fall_base_contact": ~finite | base_contact | upside,
+    }
+    if cfg.impact is not None:
+        states = [env._imp_state for env in envs]
+        info["impact_released"] = np.array([st["released"] for st in states], dtype=bool)
+        info["impact_struck"] = np.array([st["struck"] for st in states], dtype=bool)
+        info["impact_bob_speed"] = np.array(
+            [abs(float(env.data.qvel[env._imp_qvel])) * cfg.impact.length for env in envs])
+        info["impact_strike_speed"] = np.array([st["strike_speed"] for st in states], dtype=np.float64)
+    return info
+
+
+def step_envs(envs: Sequence[Go2Env], actions: np.ndarray, domain: Any
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    """Advance the envs ``envs`` (built from one config) by one control step with ``actions`` (E, 12).
+
+    The one implementation of the step: ``Go2Env.step`` calls it with E = 1, ``Go2VecEnv.step`` with all
+    of its envs. The PD law, the observations and the info are computed for all envs at once ((E, ...)
+    arrays: the per-call cost of small numpy operations is paid once, not E times); MuJoCo steps each
+    env's data in turn. Returns ``obs (E, 45) float32, reward (E,), terminated (E,), truncated (E,),
+    info`` (arrays stacked over envs; ``domain`` is put in as given). Envs are not reset here.
+    """
+    for env in envs:
+        if env._needs_reset:
+            raise DmpcError("Go2Env.step: call reset() first (the episode has not started or has ended)")
+    n, cfg = len(envs), envs[0].config
+    a = np.clip(np.asarray(actions, dtype=np.float64).reshape(n, 12), -cfg.action_clip, cfg.action_clip)
+    if not np.all(np.isfinite(a)):
+        raise DmpcError("Go2Env.step: action contains NaN or inf")
+    target = C.NOMINAL_Q + cfg.action_scale * a
+    gain = np.array([env.params.motor_strength for env in envs])
+    kp_t, kd_g = gain * cfg.kp, gain * cfg.kd
+    hi = envs[0]._limits
+    lo = -hi
+    qpos, qvel = _gather(envs)
+    torque_sum, power_sum = np.zeros((n, 12)), np.zeros(n)
+    push_times = cfg.push.times_s
+    impact = [cfg.impact is not None and not env._imp_state["done"] for env in envs]
+    per_substep = bool(push_times) or any(impact)
+    buffered = [i for i, env in enumerate(envs) if env._delay > 0]
+    rows = rot = None
+    for _ in range(cfg.decimation):
+        if per_substep:
+            for i, env in enumerate(envs):
+                if env._push_next < len(push_times) and env.data.time >= push_times[env._push_next] - 1e-9:
+                    env._apply_push()
+                    env._push_next += 1
+                if impact[i]:
+                    env._impact_before_substep()
+        qd = qvel[:, 6:18]
+        tau = np.minimum(np.maximum(kp_t * (target - qpos[:, 7:19]) - kd_g * qd, lo), hi)
+        torque_sum += tau
+        power_sum += np.matmul(np.abs(tau)[:, None, :], np.abs(qd)[:, :, None])[:, 0, 0]  # row-wise dot
+        for i, env in enumerate(envs):
+            d = env.data
+            d.ctrl[:] = tau[i]
+            mujoco.mj_step(env.model, d)
+            if impact[i]:
+                env._impact_after_substep()
+            qpos[i], qvel[i] = d.qpos, d.qvel
+        if buffered:
+            rot = _quat_to_mats(qpos[:, 3:7])
+            rows = _proprio_rows(qpos, qvel, rot)
+            for i in buffered:
+                env = envs[i]
+                env._buf_ptr = (env._buf_ptr + 1) % env._buf.shape[0]
+                env._buf[env._buf_ptr] = rows[i]
+    if rot is None:
+        rot = _quat_to_mats(qpos[:, 3:7])
+    if len(buffered) < n:
+        rows = _proprio_rows(qpos, qvel, rot) if rows is None else rows
+        for i, env in enumerate(envs):
+            if env._delay == 0:
+                env._buf[0] = rows[i]
+    torque, power = torque_sum / cfg.decimation, power_sum / cfg.decimation
+    for i, env in enumerate(envs):
+        env._torque, env._power, env._prev_action = torque[i], float(power[i]), a[i]
+        env._steps += 1
+        mujoco.mj_kinematics(env.model, env.data)
+        env._update_command()
+
+    obs, delayed = _observations(envs)
+    info = _info_batch(envs, a, qpos, qvel, rot, delayed, domain)
+    terminated = (info["fall_strict"] if cfg.fall_criterion == "strict" else info["fall_base_contact"]).copy()
+    truncated = ~terminated & (np.array([env._steps for env in envs]) >= cfg.max_steps)
+    reward = np.zeros(n)
+    for i, env in enumerate(envs):
+        env._needs_reset = bool(terminated[i] or truncated[i])
+        if not terminated[i]:
+            reward[i] = _reward(cfg, info["base_lin_vel"][i], info["base_ang_vel"][i], env._command)
+    return obs, reward, terminated, truncated, info
+
+
+def _reward(cfg: Go2Config, v: np.ndarray, w: np.ndarray, c: np.ndarray) -> float:
+    """The env's scalar reward: exponential linear and yaw-rate tracking plus the alive bonus."""
+    lin = math.exp(-float(((v[:2] - c[:2]) ** 2).sum()) / cfg.tracking_sigma)
+    yaw = math.exp(-float((w[2] - c[2]) ** 2) / cfg.tracking_sigma)
+    return cfg.reward_lin * lin + cfg.reward_yaw * yaw + cfg.reward_alive
 
 
 # ------------------------------------------------------------------------------------------------
@@ -567,8 +657,10 @@ class Go2Env(gymnasium.Env):
 
 
 class Go2VecEnv:
-    """``num_envs`` independent :class:`Go2Env` stepped in a plain loop (measured faster than
-    ``mujoco.rollout`` here, because the PD law must run between substeps; see benchmarks/bench_env.py).
+    """``num_envs`` independent :class:`Go2Env` stepped as one batch by :func:`step_envs`: the PD law,
+    observations and info as (N, ...) arrays, MuJoCo stepping each env's data in a plain loop (measured
+    faster than ``mujoco.rollout`` here, because the PD law must run between substeps; see
+    benchmarks/bench_env.py). The same bits as stepping each :class:`Go2Env` alone.
 
     ``step(actions (N, 12))`` returns ``obs (N, 45) float32, rewards (N,), terminated (N,), truncated
     (N,), infos`` where ``infos`` maps each info key to an array stacked over envs. Finished envs reset
@@ -590,6 +682,7 @@ class Go2VecEnv:
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.layout = C.layout()
         self._seed = seed
+        self._domain: dict[str, np.ndarray] | None = None
 
     @staticmethod
     def _stack(infos: list[dict[str, Any]]) -> dict[str, Any]:
@@ -606,27 +699,29 @@ class Go2VecEnv:
         results = [
             env.reset(seed=None if seed is None else seed + i, options=options) for i, env in enumerate(self.envs)
         ]
-        return np.stack([r[0] for r in results]), self._stack([r[1] for r in results])
+        info = self._stack([r[1] for r in results])
+        self._domain = {k: v.copy() for k, v in info["domain"].items()}  # the episodes' parameters, until a reset
+        return np.stack([r[0] for r in results]), info
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs, C.ACTION_DIM):
             raise DmpcError(f"actions: expected shape ({self.num_envs}, {C.ACTION_DIM}), got {actions.shape}")
-        n = self.num_envs
-        obs = np.zeros((n, C.OBS_DIM), dtype=np.float32)
-        rew, term, trunc = np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-        final_obs = np.zeros((n, C.OBS_DIM), dtype=np.float32)
-        final_state = np.zeros((n, C.STATE_DIM))
-        infos = []
-        for i, env in enumerate(self.envs):
-            o, r, te, tr, info = env.step(actions[i])
-            if te or tr:
-                final_obs[i], final_state[i] = o, info["state"]
-                o, info = env.reset()
-            obs[i], rew[i], term[i], trunc[i] = o, r, te, tr
-            infos.append(info)
-        out = self._stack(infos)
-        out["final_obs"], out["final_state"], out["_final"] = final_obs, final_state, term | trunc
+        domain = None if self._domain is None else {k: v.copy() for k, v in self._domain.items()}
+        obs, rew, term, trunc, out = step_envs(self.envs, actions, domain)
+        done = term | trunc
+        final_obs = np.zeros((self.num_envs, C.OBS_DIM), dtype=np.float32)
+        final_state = np.zeros((self.num_envs, C.STATE_DIM))
+        for i in np.flatnonzero(done):
+            final_obs[i], final_state[i] = obs[i], out["state"][i]
+            obs[i], info = self.envs[i].reset()
+            for key, value in info.items():
+                if key == "domain":
+                    for k, v in value.items():
+                        out["domain"][k][i] = self._domain[k][i] = v
+                else:
+                    out[key][i] = value
+        out["final_obs"], out["final_state"], out["_final"] = final_obs, final_state, done
         return obs, rew, term, trunc, out
 
     def close(self) -> None:
