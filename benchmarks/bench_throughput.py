@@ -64,6 +64,19 @@ class TimedEnv:
         self.clock[0] += time.perf_counter() - t
         return out
 
+    @staticmethod
+    def step_many(envs: list[TimedEnv], actions: Any) -> list[Any]:
+        """The wrapped envs' batched step (what the rollout calls when their class has one), timed."""
+        inner = [e.env for e in envs]
+        step_many = getattr(type(inner[0]), "step_many", None)
+        t = time.perf_counter()
+        if step_many is not None:
+            out = step_many(inner, actions)
+        else:
+            out = [e.step(a) for e, a in zip(inner, actions, strict=True)]
+        envs[0].clock[0] += time.perf_counter() - t
+        return out
+
     def __getattr__(self, name: str) -> Any:
         return getattr(self.env, name)
 

@@ -123,7 +123,8 @@ def test_vec_env_equals_each_env_stepped_alone(cfg: dict) -> None:
     for i, env in enumerate(alone):
         o, info = env.reset(seed=seed + i)
         _assert_same(obs[i], o)
-        _assert_same({k: {kk: vv[i] for kk, vv in v.items()} if k == "domain" else v[i] for k, v in infos.items()}, info)
+        first = {k: {kk: vv[i] for kk, vv in v.items()} if k == "domain" else v[i] for k, v in infos.items()}
+        _assert_same(first, info)
     rng = np.random.default_rng(0)
     contacts = resets = 0
     for t in range(80):

@@ -141,6 +141,11 @@ def rollout(
     ``on_step(i, t, info, terminated, truncated)`` runs
     after env i's step t, ``on_tick(t)`` after every env stepped at tick t. ``should_stop()`` is
     asked before every tick; when true, :class:`RolloutInterrupted` is raised.
+
+    Envs of one class that has ``step_many(envs, actions) -> [step result per env]`` (a staticmethod
+    returning what each ``env.step(actions[i])`` would) are stepped through it, all live envs of a tick
+    in one call (the Go2 env batches its PD law, observations and info that way); the others one by one.
+    Either way every env of a tick is stepped before the tick's ``on_step`` calls.
     """
     if int(steps) < 1:
         raise DmpcError(f"rollout: steps must be at least 1, got {steps}")
@@ -157,6 +162,8 @@ def rollout(
     bounds = [(getattr(getattr(e, "action_space", None), "low", None),
                getattr(getattr(e, "action_space", None), "high", None)) for e in envs]
     alive = np.ones(n, dtype=bool)
+    kind = type(envs[0])
+    step_many = getattr(kind, "step_many", None) if all(type(e) is kind for e in envs) else None
     policy.reset(np.stack([e.seen[-1] for e in episodes]), [e.observations[-1] for e in episodes], infos)
     tick = 0
     for t in range(int(steps)):
@@ -164,13 +171,15 @@ def rollout(
             raise RolloutInterrupted
         actions = np.asarray(policy.act(np.stack([e.seen[-1] for e in episodes]),
                                         [e.observations[-1] for e in episodes], infos))
-        for i, env in enumerate(envs):
-            if not alive[i]:
-                continue
+        live = np.flatnonzero(alive)
+        if step_many is not None:
+            results = step_many([envs[i] for i in live], actions[live])
+        else:
+            results = [envs[i].step(actions[i]) for i in live]
+        for i, (obs, reward, terminated, truncated, info) in zip(live, results, strict=True):
             ep, a = episodes[i], actions[i]
             if "command" in infos[i]:
                 ep.commands.append(np.asarray(infos[i]["command"], dtype=np.float64))
-            obs, reward, terminated, truncated, info = env.step(a)
             ep.actions.append(np.asarray(a))
             low, high = bounds[i]
             ep.applied.append(np.asarray(info["action"], dtype=np.float64) if "action" in info

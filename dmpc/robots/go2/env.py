@@ -242,6 +242,7 @@ class Go2Env(gymnasium.Env):
         base.update(overrides)
         self.config: Go2Config = Go2Config.coerce(base)
         cfg = self.config
+        self._config_key = cfg.model_dump_json()  # step_many batches envs with equal keys
         self.render_mode = None
         self.model = build_model(cfg)
         self.data = mujoco.MjData(self.model)
@@ -361,6 +362,24 @@ class Go2Env(gymnasium.Env):
         a = np.asarray(action, dtype=np.float64).reshape(1, 12)
         obs, reward, terminated, truncated, info = step_envs([self], a, self.params.as_dict())
         return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), _unstack(info)
+
+    @staticmethod
+    def step_many(envs: Sequence[Go2Env], actions: np.ndarray) -> list[tuple[np.ndarray, float, bool, bool, dict]]:
+        """``[env.step(actions[i]) for i, env in enumerate(envs)]``, bit for bit, computed as one
+        :func:`step_envs` batch per group of envs with equal configs (what ``dmpc.apps.rollout`` calls)."""
+        actions = np.asarray(actions, dtype=np.float64).reshape(len(envs), 12)
+        groups: dict[str, list[int]] = {}
+        for i, env in enumerate(envs):
+            groups.setdefault(env._config_key, []).append(i)
+        out: list[Any] = [None] * len(envs)
+        for idx in groups.values():
+            group = [envs[i] for i in idx]
+            obs, reward, terminated, truncated, info = step_envs(group, actions[idx], None)
+            for j, i in enumerate(idx):
+                row = {k: group[j].params.as_dict() if k == "domain" else _SCALARS[k](v[j]) if k in _SCALARS else v[j]
+                       for k, v in info.items()}
+                out[i] = (obs[j], float(reward[j]), bool(terminated[j]), bool(truncated[j]), row)
+        return out
 
     # -- internals -------------------------------------------------------------------------------
     def _update_command(self) -> None:
