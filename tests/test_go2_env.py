@@ -103,7 +103,7 @@ def _assert_same(a: object, b: object, path: str = "") -> None:
         return
     x, y = np.asarray(a), np.asarray(b)
     assert x.dtype == y.dtype and x.shape == y.shape, (path, x.dtype, y.dtype, x.shape, y.shape)
-    assert np.array_equal(x, y, equal_nan=True), (path, x, y)
+    assert x.tobytes() == y.tobytes(), (path, x, y)  # bit for bit, signed zeros included
 
 
 @pytest.mark.parametrize("cfg", [

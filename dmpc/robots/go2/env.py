@@ -192,6 +192,8 @@ _DIAG = np.array([True, False, False, False, True, False, False, False, True])
 def _quat_to_mats(q: np.ndarray) -> np.ndarray:
     """(E, 3, 3) body-to-world rotations of the (E, 4) unit quaternions (w x y z); the same arithmetic,
     so the same bits, as :func:`_quat_to_mat` row by row."""
+    if q.shape[0] == 1:  # one env: the scalar formula is cheaper than the table's index operations
+        return _quat_to_mat(q[0])[None]
     p = q[:, _PAIRS[:, 0]] * q[:, _PAIRS[:, 1]]
     m = 2 * (p[:, _ENTRY_I] + _ENTRY_S * p[:, _ENTRY_J])
     return np.where(_DIAG, 1 - m, m).reshape(-1, 3, 3)
@@ -205,12 +207,9 @@ def _to_body(rot: np.ndarray, v: np.ndarray) -> np.ndarray:
 def _proprio_rows(qpos: np.ndarray, qvel: np.ndarray, rot: np.ndarray) -> np.ndarray:
     """(E, 33) (angular velocity, projected gravity, q, qdot, body-frame linear velocity) of the states
     ``qpos`` (E, nq), ``qvel`` (E, nv) with base rotations ``rot`` (E, 3, 3): the latency ring buffer's rows."""
-    w, x, y, z = qpos[:, 3], qpos[:, 4], qpos[:, 5], qpos[:, 6]
     row = np.empty((qpos.shape[0], 33))
     row[:, 0:3] = qvel[:, 3:6]
-    row[:, 3] = -2.0 * (x * z - w * y)
-    row[:, 4] = -2.0 * (y * z + w * x)
-    row[:, 5] = -(1.0 - 2.0 * (x * x + y * y))
+    row[:, 3:6] = -rot[:, 2, :]  # projected gravity: the world z axis in the body frame
     row[:, 6:18] = qpos[:, 7:19]
     row[:, 18:30] = qvel[:, 6:18]
     row[:, 30:33] = _to_body(rot, qvel[:, 0:3])
@@ -246,6 +245,8 @@ class Go2Env(gymnasium.Env):
         self.render_mode = None
         self.model = build_model(cfg)
         self.data = mujoco.MjData(self.model)
+        # the handles the batched step uses every substep (MjData's arrays are fixed for its lifetime)
+        self._mj = (self.model, self.data, self.data.ctrl, self.data.qpos, self.data.qvel)
         m = self.model
         self._trunk = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "trunk")
         self._nominal_model = R.NominalModel.save(m, self._trunk)
@@ -260,6 +261,7 @@ class Go2Env(gymnasium.Env):
         self._is_base = np.zeros(m.ngeom, dtype=bool)
         self._is_base[[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in C.BASE_GEOMS]] = True
         self._force6 = np.zeros(6)
+        self._pair_tables = self._contact_tables()
         self._flags: dict[str, Any] = {}
         self._imp_joint = self._imp_geom = self._imp_mocap = -1
         if cfg.impact is not None:
@@ -456,6 +458,16 @@ class Go2Env(gymnasium.Env):
             m.geom_conaffinity[self._imp_geom] = 0  # one strike per episode
             st["done"] = True
 
+    def _contact_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Lookup tables of the contact classification: ``pair[g1, g2]`` the geom that touches the ground
+        in a contact of geoms g1, g2 (g2 when g1 is ground, g1 when g2 is, else -1), and, indexed by that
+        geom (-1: the last entry), its foot (or -1), whether it is a strict-fall geom, a trunk geom."""
+        ground, ng = self._is_ground, self.model.ngeom
+        g1, g2 = np.meshgrid(np.arange(ng), np.arange(ng), indexing="ij")
+        pair = np.where(ground[g1], g2, np.where(ground[g2], g1, -1))
+        return (pair, np.append(self._foot_of_geom, -1), np.append(self._is_fall, False),
+                np.append(self._is_base, False))
+
     def _delayed(self) -> np.ndarray:
         """(33,) the proprioceptive row written ``latency_s`` ago (:func:`_proprio_rows`' order)."""
         return self._buf[(self._buf_ptr - self._delay) % self._buf.shape[0]]
@@ -495,24 +507,26 @@ def _observations(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray]:
 
 def _contacts(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Feet in ground contact (E, 4), whether a strict-fall geom touches the ground (E,), and the norm
-    (N) of the net ground force on the trunk body (E,); all envs' contacts classified at once."""
+    (N) of the net ground force on the trunk body (E,); all envs' contacts classified at once through
+    the geom-pair tables of :meth:`Go2Env._contact_tables`."""
     n = len(envs)
     feet, fall, base_force = np.zeros((n, 4), dtype=bool), np.zeros(n, dtype=bool), np.zeros(n)
     counts = [env.data.ncon for env in envs]
-    if not any(counts):
+    total = sum(counts)
+    if not total:
         return feet, fall, base_force
-    ref = envs[0]  # one config: the same geom ids in every env
-    g = np.concatenate([env.data.contact.geom[:c] for env, c in zip(envs, counts, strict=True) if c])
-    owner = np.repeat(np.arange(n), counts)
-    g1, g2 = g[:, 0], g[:, 1]
-    ground1 = ref._is_ground[g1]
-    on_ground = ground1 | ref._is_ground[g2]
-    other_all = np.where(ground1, g2, g1)
-    other, who = other_all[on_ground], owner[on_ground]
-    foot = ref._foot_of_geom[other]
-    feet[who[foot >= 0], foot[foot >= 0]] = True
-    fall[who[ref._is_fall[other]]] = True
-    base = np.flatnonzero(on_ground & ref._is_base[other_all])
+    pair, foot_of, is_fall, is_base = envs[0]._pair_tables  # one config: the same geom ids in every env
+    if n == 1:
+        g, owner = envs[0].data.contact.geom[:total], np.zeros(total, dtype=np.intp)
+    else:
+        g = np.concatenate([env.data.contact.geom[:c] for env, c in zip(envs, counts, strict=True) if c])
+        owner = np.repeat(np.arange(n), counts)
+    other = pair[g[:, 0], g[:, 1]]  # the non-ground geom of a ground contact, -1 for other contacts
+    foot = foot_of[other]
+    on_foot = foot >= 0
+    feet[owner[on_foot], foot[on_foot]] = True
+    fall[owner[is_fall[other]]] = True
+    base = np.flatnonzero(is_base[other])
     if base.size:
         start = np.cumsum([0, *counts])
         for e in np.unique(owner[base]):
@@ -521,7 +535,7 @@ def _contacts(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray, np.ndarra
             for k in base[owner[base] == e] - start[e]:
                 mujoco.mj_contactForce(m, d, int(k), env._force6)
                 f = d.contact.frame[k].reshape(3, 3).T @ env._force6[:3]  # contact frame -> world
-                net += f if ref._is_ground[d.contact.geom[k, 1]] else -f  # same sign for every contact
+                net += f if env._is_ground[d.contact.geom[k, 1]] else -f  # same sign for every contact
             base_force[e] = float(np.linalg.norm(net))
     return feet, fall, base_force
 
@@ -583,6 +597,73 @@ def _info_batch(envs: Sequence[Go2Env], actions: np.ndarray, qpos: np.ndarray, q
     return info
 
 
+def _advance(envs: Sequence[Go2Env], a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The physics of one control step for clipped actions ``a`` (E, 12): ``decimation`` substeps of the
+    PD law (pushes and the pendulum between them), the latency rows, torque and power means, the step
+    count and the command. Returns the new (E, nq) positions, (E, nv) velocities and (E, 3, 3) rotations."""
+    n, cfg = len(envs), envs[0].config
+    target = C.NOMINAL_Q + cfg.action_scale * a
+    gain = np.array([env.params.motor_strength for env in envs])
+    kp_t, kd_g = gain * cfg.kp, gain * cfg.kd
+    hi = envs[0]._limits
+    lo = -hi
+    qpos, qvel = _gather(envs)
+    q, qd = qpos[:, 7:19], qvel[:, 6:18]  # views: the rows are refreshed in place after every substep
+    torque_sum = np.zeros((n, 12))
+    abs_tau, abs_qd = np.empty((cfg.decimation, n, 12)), np.empty((cfg.decimation, n, 12))
+    push_times = cfg.push.times_s
+    impact = [cfg.impact is not None and not env._imp_state["done"] for env in envs]
+    per_substep = bool(push_times) or any(impact)
+    buffered = [i for i, env in enumerate(envs) if env._delay > 0]
+    rows = rot = None
+    for sub in range(cfg.decimation):
+        if per_substep:
+            for i, env in enumerate(envs):
+                if env._push_next < len(push_times) and env.data.time >= push_times[env._push_next] - 1e-9:
+                    env._apply_push()
+                    env._push_next += 1
+                if impact[i]:
+                    env._impact_before_substep()
+        tau = np.minimum(np.maximum(kp_t * (target - q) - kd_g * qd, lo), hi)
+        torque_sum += tau
+        np.abs(tau, out=abs_tau[sub])
+        np.abs(qd, out=abs_qd[sub])
+        for i, env in enumerate(envs):
+            m, d, ctrl, d_qpos, d_qvel = env._mj
+            ctrl[:] = tau[i]
+            mujoco.mj_step(m, d)
+            if impact[i]:
+                env._impact_after_substep()
+            qpos[i], qvel[i] = d_qpos, d_qvel
+        if buffered:
+            rot = _quat_to_mats(qpos[:, 3:7])
+            rows = _proprio_rows(qpos, qvel, rot)
+            for i in buffered:
+                env = envs[i]
+                env._buf_ptr = (env._buf_ptr + 1) % env._buf.shape[0]
+                env._buf[env._buf_ptr] = rows[i]
+    if rot is None:
+        rot = _quat_to_mats(qpos[:, 3:7])
+    if len(buffered) < n:
+        rows = _proprio_rows(qpos, qvel, rot) if rows is None else rows
+        for i, env in enumerate(envs):
+            if env._delay == 0:
+                env._buf[0] = rows[i]
+    # mean power: each substep's sum_j |tau_j| |qdot_j| (row-wise dots as one stacked matmul: the bits of
+    # np.dot; np.einsum's differ), summed over the substeps in order
+    dots = np.matmul(abs_tau[:, :, None, :], abs_qd[:, :, :, None])[:, :, 0, 0]  # (decimation, E)
+    power_sum = np.zeros(n)
+    for sub in range(cfg.decimation):
+        power_sum += dots[sub]
+    torque, power = torque_sum / cfg.decimation, power_sum / cfg.decimation
+    for i, env in enumerate(envs):
+        env._torque, env._power, env._prev_action = torque[i], float(power[i]), a[i]
+        env._steps += 1
+        mujoco.mj_kinematics(env.model, env.data)
+        env._update_command()
+    return qpos, qvel, rot
+
+
 def step_envs(envs: Sequence[Go2Env], actions: np.ndarray, domain: Any
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
     """Advance the envs ``envs`` (built from one config) by one control step with ``actions`` (E, 12).
@@ -600,58 +681,7 @@ def step_envs(envs: Sequence[Go2Env], actions: np.ndarray, domain: Any
     a = np.clip(np.asarray(actions, dtype=np.float64).reshape(n, 12), -cfg.action_clip, cfg.action_clip)
     if not np.all(np.isfinite(a)):
         raise DmpcError("Go2Env.step: action contains NaN or inf")
-    target = C.NOMINAL_Q + cfg.action_scale * a
-    gain = np.array([env.params.motor_strength for env in envs])
-    kp_t, kd_g = gain * cfg.kp, gain * cfg.kd
-    hi = envs[0]._limits
-    lo = -hi
-    qpos, qvel = _gather(envs)
-    torque_sum, power_sum = np.zeros((n, 12)), np.zeros(n)
-    push_times = cfg.push.times_s
-    impact = [cfg.impact is not None and not env._imp_state["done"] for env in envs]
-    per_substep = bool(push_times) or any(impact)
-    buffered = [i for i, env in enumerate(envs) if env._delay > 0]
-    rows = rot = None
-    for _ in range(cfg.decimation):
-        if per_substep:
-            for i, env in enumerate(envs):
-                if env._push_next < len(push_times) and env.data.time >= push_times[env._push_next] - 1e-9:
-                    env._apply_push()
-                    env._push_next += 1
-                if impact[i]:
-                    env._impact_before_substep()
-        qd = qvel[:, 6:18]
-        tau = np.minimum(np.maximum(kp_t * (target - qpos[:, 7:19]) - kd_g * qd, lo), hi)
-        torque_sum += tau
-        power_sum += np.matmul(np.abs(tau)[:, None, :], np.abs(qd)[:, :, None])[:, 0, 0]  # row-wise dot
-        for i, env in enumerate(envs):
-            d = env.data
-            d.ctrl[:] = tau[i]
-            mujoco.mj_step(env.model, d)
-            if impact[i]:
-                env._impact_after_substep()
-            qpos[i], qvel[i] = d.qpos, d.qvel
-        if buffered:
-            rot = _quat_to_mats(qpos[:, 3:7])
-            rows = _proprio_rows(qpos, qvel, rot)
-            for i in buffered:
-                env = envs[i]
-                env._buf_ptr = (env._buf_ptr + 1) % env._buf.shape[0]
-                env._buf[env._buf_ptr] = rows[i]
-    if rot is None:
-        rot = _quat_to_mats(qpos[:, 3:7])
-    if len(buffered) < n:
-        rows = _proprio_rows(qpos, qvel, rot) if rows is None else rows
-        for i, env in enumerate(envs):
-            if env._delay == 0:
-                env._buf[0] = rows[i]
-    torque, power = torque_sum / cfg.decimation, power_sum / cfg.decimation
-    for i, env in enumerate(envs):
-        env._torque, env._power, env._prev_action = torque[i], float(power[i]), a[i]
-        env._steps += 1
-        mujoco.mj_kinematics(env.model, env.data)
-        env._update_command()
-
+    qpos, qvel, rot = _advance(envs, a)
     obs, delayed = _observations(envs)
     info = _info_batch(envs, a, qpos, qvel, rot, delayed, domain)
     terminated = (info["fall_strict"] if cfg.fall_criterion == "strict" else info["fall_base_contact"]).copy()
