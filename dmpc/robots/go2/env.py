@@ -274,7 +274,6 @@ class Go2Env(gymnasium.Env):
         self._ray_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)
         self._ray_geomid = np.zeros(1, dtype=np.int32)
         self._limits = np.asarray(C.TORQUE_LIMITS)
-        self._decimation = cfg.decimation
         self.action_space = gymnasium.spaces.Box(-cfg.action_clip, cfg.action_clip, (C.ACTION_DIM,), np.float32)
         self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (C.OBS_DIM,), np.float32)
         self.layout = C.layout()
@@ -351,13 +350,13 @@ class Go2Env(gymnasium.Env):
         self._power = 0.0
         self._delay = int(round(self.params.latency_s / cfg.sim_dt))
         qpos, qvel = _gather([self])
+        rot = _quat_to_mats(qpos[:, 3:7])
         self._buf = np.zeros((self._delay + 1, 33))
-        self._buf[:] = _proprio_rows(qpos, qvel, _quat_to_mats(qpos[:, 3:7]))[0]
+        self._buf[:] = _proprio_rows(qpos, qvel, rot)[0]
         self._buf_ptr = 0
         self._needs_reset = False
         obs, delayed = _observations([self])
-        info = _info_batch([self], np.zeros((1, 12)), qpos, qvel, _quat_to_mats(qpos[:, 3:7]), delayed,
-                           self.params.as_dict())
+        info = _info_batch([self], np.zeros((1, 12)), qpos, qvel, rot, delayed, self.params.as_dict())
         return obs[0], _unstack(info)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
