@@ -147,6 +147,19 @@ def test_vec_env_equals_each_env_stepped_alone(cfg: dict) -> None:
         assert contacts > 0  # and the trunk-contact force
 
 
+def test_vec_env_domain_follows_an_env_reset_on_its_own() -> None:
+    """Go2VecEnv keeps the stacked domain parameters between resets; an env reset directly (not by the
+    autoreset) still reports its new episode's parameters in the next step's info."""
+    vec = Go2VecEnv(3, {"randomization": {"enabled": True}}, seed=0)
+    vec.reset()
+    vec.step(np.zeros((3, 12)))
+    vec.envs[1].reset(seed=99)
+    *_, infos = vec.step(np.zeros((3, 12)))
+    for k, v in vec.envs[1].params.as_dict().items():
+        assert np.array_equal(infos["domain"][k][1], v), k
+    assert infos["base_mass"][1] == vec.envs[1].model.body_mass[vec.envs[1]._trunk]
+
+
 # -- Go2 specifics ---------------------------------------------------------------------------------
 
 

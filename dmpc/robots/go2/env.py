@@ -730,7 +730,8 @@ class Go2VecEnv:
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.layout = C.layout()
         self._seed = seed
-        self._domain: dict[str, np.ndarray] | None = None
+        self._domain: dict[str, np.ndarray] | None = None  # the envs' DomainParams stacked, rebuilt on a reset
+        self._domain_of: list[Any] = []  # the DomainParams each row was stacked from
 
     @staticmethod
     def _stack(infos: list[dict[str, Any]]) -> dict[str, Any]:
@@ -748,14 +749,20 @@ class Go2VecEnv:
             env.reset(seed=None if seed is None else seed + i, options=options) for i, env in enumerate(self.envs)
         ]
         info = self._stack([r[1] for r in results])
-        self._domain = {k: v.copy() for k, v in info["domain"].items()}  # the episodes' parameters, until a reset
+        self._domain = {k: v.copy() for k, v in info["domain"].items()}
+        self._domain_of = [env.params for env in self.envs]
         return np.stack([r[0] for r in results]), info
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs, C.ACTION_DIM):
             raise DmpcError(f"actions: expected shape ({self.num_envs}, {C.ACTION_DIM}), got {actions.shape}")
-        domain = None if self._domain is None else {k: v.copy() for k, v in self._domain.items()}
+        domain = None
+        if self._domain is not None:
+            for i, env in enumerate(self.envs):
+                if env.params is not self._domain_of[i]:  # an env reset on its own since: its row anew
+                    self._domain_row(i, env.params.as_dict())
+            domain = {k: v.copy() for k, v in self._domain.items()}
         obs, rew, term, trunc, out = step_envs(self.envs, actions, domain)
         done = term | trunc
         final_obs = np.zeros((self.num_envs, C.OBS_DIM), dtype=np.float32)
@@ -765,12 +772,19 @@ class Go2VecEnv:
             obs[i], info = self.envs[i].reset()
             for key, value in info.items():
                 if key == "domain":
+                    self._domain_row(i, value)
                     for k, v in value.items():
-                        out["domain"][k][i] = self._domain[k][i] = v
+                        out["domain"][k][i] = v
                 else:
                     out[key][i] = value
         out["final_obs"], out["final_state"], out["_final"] = final_obs, final_state, done
         return obs, rew, term, trunc, out
+
+    def _domain_row(self, i: int, domain: dict[str, Any]) -> None:
+        assert self._domain is not None
+        for k, v in domain.items():
+            self._domain[k][i] = v
+        self._domain_of[i] = self.envs[i].params
 
     def close(self) -> None:
         for env in self.envs:
