@@ -411,3 +411,51 @@ def test_a_planner_in_the_loop_sees_the_delayed_state() -> None:
     np.testing.assert_array_equal(np.stack(policy.given)[1:, 0], seen[: len(policy.given) - 1])
     np.testing.assert_allclose(seen[2:, 12:24], true[1:-1, 12:24], atol=1e-12)  # q one step late
     assert np.abs(seen[2:, 12:24] - true[2:, 12:24]).max() > 1e-5
+
+
+def test_the_closed_loop_batches_the_envs_of_a_tick_with_the_same_result() -> None:
+    """dmpc.apps.rollout steps Go2 envs through Go2Env.step_many (one batch per tick): the recorded
+    episodes equal a rollout of the same envs behind a wrapper without step_many, byte for byte, also
+    when envs fall at different ticks; a subclass that overrides step is stepped through its step."""
+    from dmpc.apps.rollout import rollout
+
+    class Noise:
+        def __init__(self) -> None:
+            self.rng = np.random.default_rng(1)
+
+        def reset(self, states: np.ndarray, observations: list, infos: list) -> None:
+            return None
+
+        def act(self, states: np.ndarray, observations: list, infos: list) -> np.ndarray:
+            return self.rng.normal(0.0, 1.5, (len(states), 12))  # some envs fall, at different ticks
+
+    class OneByOne:  # no step_many: the rollout steps it alone
+        def __init__(self, env: Go2Env) -> None:
+            self.env = env
+
+        def step(self, action: np.ndarray) -> tuple:
+            return self.env.step(action)
+
+        def __getattr__(self, name: str) -> object:
+            return getattr(self.env, name)
+
+    cfg = {"randomization": {"enabled": True}, "episode_length_s": 2.0}
+    runs = [rollout(envs, Noise(), 100, seeds=[0, 1, 2, 3], state_dim=48, label_keys=("foot_contact",))
+            for envs in ([Go2Env(cfg) for _ in range(4)], [OneByOne(Go2Env(cfg)) for _ in range(4)])]
+    lengths = [ep.length for ep in runs[0].episodes]
+    assert len(set(lengths)) > 1 and runs[0].falls > 0  # envs left the batch at different ticks
+    for a, b in zip(runs[0].episodes, runs[1].episodes, strict=True):
+        assert a.length == b.length and a.terminated == b.terminated
+        for name in ("states", "seen", "actions", "applied", "observations", "commands"):
+            assert np.stack(getattr(a, name)).tobytes() == np.stack(getattr(b, name)).tobytes(), name
+        assert np.array(a.rewards).tobytes() == np.array(b.rewards).tobytes()
+        assert np.stack(a.labels["foot_contact"]).tobytes() == np.stack(b.labels["foot_contact"]).tobytes()
+
+    class Doubled(Go2Env):
+        def step(self, action: np.ndarray) -> tuple:
+            obs, reward, terminated, truncated, info = super().step(action)
+            return obs, 2.0 * reward, terminated, truncated, info
+
+    plain, doubled = (rollout([cls() for _ in range(2)], Noise(), 5, seeds=[0, 1]) for cls in (Go2Env, Doubled))
+    for a, b in zip(plain.episodes, doubled.episodes, strict=True):
+        assert np.allclose(2.0 * np.array(a.rewards), b.rewards)

@@ -367,7 +367,10 @@ class Go2Env(gymnasium.Env):
     @staticmethod
     def step_many(envs: Sequence[Go2Env], actions: np.ndarray) -> list[tuple[np.ndarray, float, bool, bool, dict]]:
         """``[env.step(actions[i]) for i, env in enumerate(envs)]``, bit for bit, computed as one
-        :func:`step_envs` batch per group of envs with equal configs (what ``dmpc.apps.rollout`` calls)."""
+        :func:`step_envs` batch per group of envs with equal configs (what ``dmpc.apps.rollout`` calls);
+        envs of a subclass that overrides ``step`` are stepped through it, one by one."""
+        if any(type(env).step is not Go2Env.step for env in envs):  # a subclass's own step is honoured
+            return [env.step(a) for env, a in zip(envs, actions, strict=True)]
         actions = np.asarray(actions, dtype=np.float64).reshape(len(envs), 12)
         groups: dict[str, list[int]] = {}
         for i, env in enumerate(envs):
