@@ -44,6 +44,11 @@ step's last substep (one substep old); positions and velocities are current.
 
 A dataset row for step t is ``concat(info_t["state"], a_t)`` where ``a_t`` is the action then sent to
 ``step`` (which equals ``info_{t+1}["action"]``).
+
+One step is computed by :func:`step_envs` for any number of envs at once (the PD law, observations and
+info as (E, ...) arrays; MuJoCo steps each env's data in turn): ``Go2Env.step`` is a batch of one,
+``Go2Env.step_many`` (what ``dmpc.apps.rollout`` calls) and ``Go2VecEnv.step`` batch their envs, with
+the same bits as stepping each env alone.
 """
 
 from __future__ import annotations
