@@ -160,6 +160,24 @@ def test_vec_env_domain_follows_an_env_reset_on_its_own() -> None:
     assert infos["base_mass"][1] == vec.envs[1].model.body_mass[vec.envs[1]._trunk]
 
 
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_env_steps_its_own_physics(how: str) -> None:
+    """A deep-copied or unpickled Go2Env continues the original's episode exactly and independently (the
+    batched step keeps views of MjData's arrays; a copy must take them from its own data)."""
+    import copy
+    import pickle
+
+    env = Go2Env(randomization={"enabled": True})
+    env.reset(seed=0)
+    _steps(env, 5)
+    twin = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
+    action = np.full(12, 0.5)
+    ours = [env.step(action)[0] for _ in range(10)]
+    theirs = [twin.step(action)[0] for _ in range(10)]
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(ours, theirs, strict=True))
+    assert env.data.time == twin.data.time and env.data is not twin.data
+
+
 # -- Go2 specifics ---------------------------------------------------------------------------------
 
 

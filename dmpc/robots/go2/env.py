@@ -250,8 +250,7 @@ class Go2Env(gymnasium.Env):
         self.render_mode = None
         self.model = build_model(cfg)
         self.data = mujoco.MjData(self.model)
-        # the handles the batched step uses every substep (MjData's arrays are fixed for its lifetime)
-        self._mj = (self.model, self.data, self.data.ctrl, self.data.qpos, self.data.qvel)
+        self._bind()
         m = self.model
         self._trunk = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "trunk")
         self._nominal_model = R.NominalModel.save(m, self._trunk)
@@ -294,6 +293,19 @@ class Go2Env(gymnasium.Env):
         self._buf = np.zeros((1, 33))
         self._buf_ptr = 0
         self._needs_reset = True
+
+    def _bind(self) -> None:
+        """The handles the batched step uses every substep (views of MjData's arrays, fixed for its lifetime)."""
+        self._mj = (self.model, self.data, self.data.ctrl, self.data.qpos, self.data.qvel)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_mj", None)  # views: a copy must take them from its own MjData
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind()
 
     # -- public helpers -------------------------------------------------------------------------
     @property
