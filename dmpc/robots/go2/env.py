@@ -372,14 +372,15 @@ class Go2Env(gymnasium.Env):
         self._buf[:] = _proprio_rows(qpos, qvel, rot)[0]
         self._buf_ptr = 0
         self._needs_reset = False
-        obs, delayed = _observations([self])
-        info = _info_batch([self], np.zeros((1, 12)), qpos, qvel, rot, delayed, self.params.as_dict())
-        return obs[0], _unstack(info)
+        obs, seen = _observations([self])
+        domain = self.params.as_dict()
+        return obs[0], _env_info(_info_batch([self], np.zeros((1, 12)), qpos, qvel, rot, seen, domain), 0, domain)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         a = np.asarray(action, dtype=np.float64).reshape(1, 12)
-        obs, reward, terminated, truncated, info = step_envs([self], a, self.params.as_dict())
-        return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), _unstack(info)
+        domain = self.params.as_dict()
+        obs, reward, terminated, truncated, info = step_envs([self], a, domain)
+        return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), _env_info(info, 0, domain)
 
     @staticmethod
     def step_many(envs: Sequence[Go2Env], actions: np.ndarray) -> list[tuple[np.ndarray, float, bool, bool, dict]]:
@@ -397,8 +398,7 @@ class Go2Env(gymnasium.Env):
             group = [envs[i] for i in idx]
             obs, reward, terminated, truncated, info = step_envs(group, actions[idx], None)
             for j, i in enumerate(idx):
-                row = {k: group[j].params.as_dict() if k == "domain" else _SCALARS[k](v[j]) if k in _SCALARS else v[j]
-                       for k, v in info.items()}
+                row = _env_info(info, j, group[j].params.as_dict())
                 out[i] = (obs[j], float(reward[j]), bool(terminated[j]), bool(truncated[j]), row)
         return out
 
@@ -506,9 +506,9 @@ _SCALARS: dict[str, type] = {
 }
 
 
-def _unstack(info: dict[str, Any]) -> dict[str, Any]:
-    """The one env's info of a batch of one (scalars as Python floats and bools)."""
-    return {k: v if k == "domain" else _SCALARS[k](v[0]) if k in _SCALARS else v[0] for k, v in info.items()}
+def _env_info(info: dict[str, Any], j: int, domain: Any) -> dict[str, Any]:
+    """Env ``j``'s info out of a batch's (scalars as Python floats and bools), with its ``domain``."""
+    return {k: domain if k == "domain" else _SCALARS[k](v[j]) if k in _SCALARS else v[j] for k, v in info.items()}
 
 
 def _gather(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray]:
@@ -517,11 +517,15 @@ def _gather(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray]:
     return qpos, np.array([env.data.qvel for env in envs])
 
 
-def _observations(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray]:
-    """(E, 45) float32 observations and the (E, 33) delayed proprioceptive rows they come from."""
+Seen = tuple[np.ndarray, np.ndarray, np.ndarray]  # (E, 33) delayed rows, (E, 3) commands, (E, 12) previous actions
+
+
+def _observations(envs: Sequence[Go2Env]) -> tuple[np.ndarray, Seen]:
+    """(E, 45) float32 observations and what they are made of (the info's observed state reuses it)."""
     delayed = np.array([env._delayed() for env in envs])
     cmd, prev = np.array([env._command for env in envs]), np.array([env._prev_action for env in envs])
-    return np.concatenate([delayed[:, 0:6], cmd, delayed[:, 6:30], prev], axis=1).astype(np.float32), delayed
+    obs = np.concatenate([delayed[:, 0:6], cmd, delayed[:, 6:30], prev], axis=1).astype(np.float32)
+    return obs, (delayed, cmd, prev)
 
 
 def _contacts(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -560,13 +564,13 @@ def _contacts(envs: Sequence[Go2Env]) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 
 def _info_batch(envs: Sequence[Go2Env], actions: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, rot: np.ndarray,
-                delayed: np.ndarray, domain: Any) -> dict[str, Any]:
+                seen: Seen, domain: Any) -> dict[str, Any]:
     """The info of every env (the module docstring's keys) as (E, ...) arrays, from their current state
-    ``qpos`` / ``qvel`` (as :func:`_gather` gives it; base rotations ``rot``) and ``delayed`` rows;
-    ``domain`` is put in as given."""
+    ``qpos`` / ``qvel`` (as :func:`_gather` gives it; base rotations ``rot``) and what the observations
+    were made of (``seen``, :func:`_observations`); ``domain`` is put in as given."""
     cfg = envs[0].config
+    delayed, cmd, prev = seen
     lin_b, ang_b, grav = _to_body(rot, qvel[:, 0:3]), qvel[:, 3:6].copy(), -rot[:, 2, :]
-    cmd, prev = np.array([env._command for env in envs]), np.array([env._prev_action for env in envs])
     state = np.concatenate([lin_b, ang_b, grav, cmd, qpos[:, 7:19], qvel[:, 6:18], prev], axis=1)
     observed = np.concatenate([delayed[:, 30:33], delayed[:, 0:6], cmd, delayed[:, 6:30], prev], axis=1)
     for i, env in enumerate(envs):
@@ -701,8 +705,8 @@ def step_envs(envs: Sequence[Go2Env], actions: np.ndarray, domain: Any
     if not np.all(np.isfinite(a)):
         raise DmpcError("Go2Env.step: action contains NaN or inf")
     qpos, qvel, rot = _advance(envs, a)
-    obs, delayed = _observations(envs)
-    info = _info_batch(envs, a, qpos, qvel, rot, delayed, domain)
+    obs, seen = _observations(envs)
+    info = _info_batch(envs, a, qpos, qvel, rot, seen, domain)
     terminated = (info["fall_strict"] if cfg.fall_criterion == "strict" else info["fall_base_contact"]).copy()
     truncated = ~terminated & (np.array([env._steps for env in envs]) >= cfg.max_steps)
     reward = np.zeros(n)
