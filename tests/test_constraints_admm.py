@@ -379,3 +379,57 @@ def test_fast_projector_takes_the_polytope_ball_solver_only_for_a_ball_on_all_en
     fast = full.project_fast(y)
     assert qp.info.uncertified > 0
     assert float((fast - full.project_cvxpy(y)).abs().max()) <= 2e-5
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("ball", [False, True])
+def test_polytope_kernels_on_trajectories_equal_the_gathered_path(dtype: torch.dtype, ball: bool) -> None:
+    """The compiled kernels that read the entries from the trajectories and write the projections back
+    (``project_into``) give the bits of the path that gathers the entries in torch, casts, solves and
+    scatters; a non-contiguous batch too; a point they cannot certify sends the group to that path."""
+    from dmpc.constraints.fast_projection import _PolytopeGroup
+
+    rng = np.random.default_rng(9)
+    A, b = rng.normal(size=(30, 12)), rng.uniform(0.5, 1.5, 30)
+    s: C.ConstraintSet = C.polytope(CTX, field="q", A=A.tolist(), b=b.tolist())
+    if ball:
+        s = C.Intersection([s, C.norm_ball(CTX, field="q", radius=1.2, center=0.05)])
+    proj = s.fast_projector()
+    (group,) = proj.groups
+    assert isinstance(group, _PolytopeGroup)
+    y = (2 * torch.randn(6, 12, 15, dtype=F64, generator=torch.Generator().manual_seed(5))).to(dtype)
+    y[0] = s.project(y[0:1])[0]  # one candidate already in the set
+    taken: list[bool] = []
+    into = type(group).project_into
+
+    def spy(self: _PolytopeGroup, flat: torch.Tensor, out: torch.Tensor) -> bool:
+        taken.append(into(self, flat, out))
+        return taken[-1]
+
+    def gathered(self: _PolytopeGroup, flat: torch.Tensor, out: torch.Tensor) -> bool:
+        return False
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(type(group), "project_into", spy)
+        fused = proj.project(y)
+        strided = proj.project(y.transpose(0, 1).contiguous().transpose(0, 1)[::2])
+        mp.setattr(type(group), "project_into", gathered)
+        ref = proj.project(y)
+        ref_strided = proj.project(y[::2])
+    assert taken == [True, True]
+    assert fused.dtype == dtype and torch.equal(fused, ref) and torch.equal(strided, ref_strided)
+    assert proj.polytopes[0].info.uncertified == 0
+    if dtype == F64:
+        assert float((fused - s.project_cvxpy(y)).abs().max()) <= 2e-5
+    # a step budget too small to certify: the gathered path (and its ADMM fallback) takes the group
+    proj.polytopes[0].settings = PolytopeSettings(max_steps=1)
+    with pytest.MonkeyPatch.context() as mp:
+        taken.clear()
+        mp.setattr(type(group), "project_into", spy)
+        fused = proj.project(y)
+        proj.engines[0]._warm.clear()  # the ADMM starts from its last call's iterates: the same start for both
+        mp.setattr(type(group), "project_into", gathered)
+        ref = proj.project(y)
+    assert taken == [False] and torch.equal(fused, ref)
+    info = proj.polytopes[0].info
+    assert info.inside + info.certified[0] < 6 * 12  # the compiled kernel left points to the fallbacks

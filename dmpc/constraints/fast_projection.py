@@ -18,7 +18,8 @@ between them. Each stack is solved by the cheapest exact method its structure al
   :mod:`dmpc.constraints.chain`, exact in n steps;
 * inequality rows on a few entries (a polytope on some elements at each step, alone or with boxes on
   them): :class:`~dmpc.constraints.polytope_qp.PolytopeQP` (a guess of the active rows, an exact solve on
-  them, a KKT certificate), the instances it does not certify through the ADMM below;
+  them, a KKT certificate), the instances it does not certify through the ADMM below; on the CPU its
+  compiled kernels read the entries from the trajectories and write the projections back themselves;
 * anything else (balls, equalities, sets coupled across many entries): a
   :class:`~dmpc.constraints.admm.BatchedADMM` with polishing.
 
@@ -119,6 +120,11 @@ class _Group:
     def solve(self, y: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
+    def project_into(self, flat: torch.Tensor, out: torch.Tensor) -> bool:
+        """Solve the group straight from the (B, L D) trajectories ``flat`` into ``out`` where the group has a
+        path for it; False (the default) when it did not, and the caller gathers the entries for :meth:`solve`."""
+        return False
+
 
 @dataclass
 class _ClampGroup(_Group):
@@ -195,6 +201,22 @@ class _PolytopeGroup(_AdmmGroup):
         assert self.qp is not None
         return self.qp.solve(yf, self.per_instance("bound", B, yf.device))
 
+    def project_into(self, flat: torch.Tensor, out: torch.Tensor) -> bool:
+        """The compiled CPU kernels on the trajectories themselves (:meth:`PolytopeQP.solve_entries`): no torch
+        gather, cast or scatter around them (at B = 16 those took a quarter of the polytope-and-ball call). Off
+        the CPU, in another dtype, or when a point is not certified, False: the generic path solves the group."""
+        if flat.device.type != "cpu" or flat.dtype not in (torch.float32, torch.float64) or out.dtype != flat.dtype:
+            return False
+        assert self.qp is not None
+        return self.qp.solve_entries(flat.numpy(), out.numpy(), *self._kernel_arrays())
+
+    def _kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """(entries, bounds) as the kernels take them: C-contiguous int64 and float64 (cached)."""
+        if not hasattr(self, "_arrays"):
+            self._arrays = (np.ascontiguousarray(self.entries, dtype=np.int64),
+                            np.ascontiguousarray(self.bound, dtype=np.float64))
+        return self._arrays
+
 
 @dataclass
 class _PolytopeBallGroup(_PolytopeGroup):
@@ -208,6 +230,15 @@ class _PolytopeBallGroup(_PolytopeGroup):
         assert self.qp is not None
         return self.qp.solve_ball(yf, *(self.per_instance(k, B, yf.device)  # type: ignore[misc]
                                         for k in ("bound", "ball_center", "ball_radius")))
+
+    def _kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """(entries, bounds, ball centers, radii (C,)) as the kernels take them (cached)."""
+        if not hasattr(self, "_arrays"):
+            self._arrays = (np.ascontiguousarray(self.entries, dtype=np.int64),
+                            np.ascontiguousarray(self.bound, dtype=np.float64),
+                            np.ascontiguousarray(self.ball_center, dtype=np.float64),
+                            np.ascontiguousarray(self.ball_radius, dtype=np.float64).reshape(-1))
+        return self._arrays
 
 
 def _polytope_ball(local: np.ndarray, eq: np.ndarray, balls: Sequence[BallRows], lo: np.ndarray, hi: np.ndarray,
@@ -390,6 +421,8 @@ class FastProjector:
         flat = tau.detach().reshape(B, self.length * self.dim)
         out = flat.clone()
         for g in self.groups:
+            if g.project_into(flat, out):
+                continue
             idx = g.tensor("entries", tau.device)
             out[:, idx] = g.solve(flat[:, idx].to(torch.float64)).to(out.dtype)
         return out.reshape(tau.shape)

@@ -42,11 +42,13 @@ Array = np.ndarray  # float64 unless the docstring says otherwise (numba ignores
 @njit
 def project_polytope(y: Array, b: Array, A: Array, G: Array, tol_rel: float, max_iter: int, x_out: Array,
                      ok_out: Array) -> int:
-    """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i}`` (``b`` (N, m)) into ``x_out`` (N, n), given
-    ``G = A A^T``; ``ok_out`` (N,): certified (the active set converged with nonnegative multipliers and
-    ``A x <= b + tol``, ``tol = tol_rel (1 + max |y_i|)``). Returns the number of points already inside."""
+    """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i}`` into ``x_out`` (N, n), given ``G = A A^T``;
+    ``b`` (C, m) with N a multiple of C (point i takes row ``i mod C``: per point, or per component of a
+    candidates x components batch); ``ok_out`` (N,): certified (the active set converged with nonnegative
+    multipliers and ``A x <= b + tol``, ``tol = tol_rel (1 + max |y_i|)``). Returns the number of points
+    already inside."""
     N, n = y.shape
-    m = A.shape[0]
+    m, C = A.shape[0], b.shape[0]
     r0 = np.empty(m)
     s = np.empty(m)
     lam = np.empty(m)
@@ -58,7 +60,8 @@ def project_polytope(y: Array, b: Array, A: Array, G: Array, tol_rel: float, max
     act = np.zeros(m, np.bool_)  # membership of W
     inside = 0
     for i in range(N):
-        ti = _residuals(y[i], b[i], A, tol_rel, r0)
+        bi = b[i % C]
+        ti = _residuals(y[i], bi, A, tol_rel, r0)
         x_out[i, :] = y[i]
         if _worst(r0) <= ti:
             inside += 1
@@ -68,7 +71,7 @@ def project_polytope(y: Array, b: Array, A: Array, G: Array, tol_rel: float, max
         lam[:] = 0.0
         act[:] = False
         q, ok = _active_set(s, lam, W, act, 0, GW, L, r, w, G, ti, max_iter)
-        ok = ok and _polish(r0, A, W, q, L, r, ti, x_out[i]) and _feasible(x_out[i], b[i], A, ti)
+        ok = ok and _polish(r0, A, W, q, L, r, ti, x_out[i]) and _feasible(x_out[i], bi, A, ti)
         if not ok:
             x_out[i, :] = y[i]
         ok_out[i] = ok
@@ -78,8 +81,8 @@ def project_polytope(y: Array, b: Array, A: Array, G: Array, tol_rel: float, max
 @njit
 def project_polytope_ball(y: Array, b: Array, A: Array, G: Array, center: Array, radius: Array, tol_rel: float,
                           max_iter: int, x_out: Array, ok_out: Array) -> None:
-    """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i, ||x - c_i|| <= R_i}`` (``b`` (N, m), ``center``
-    (N, n), ``radius`` (N,)) into ``x_out``; ``ok_out`` as :func:`project_polytope`, and ``||x - c|| <= R + tol``.
+    """Writes the projections of ``y`` (N, n) onto ``{A x <= b_i, ||x - c_i|| <= R_i}`` (``b`` (C, m), ``center``
+    (C, n), ``radius`` (C,); row ``i mod C``) into ``x_out``; ``ok_out`` as there, and ``||x - c|| <= R + tol``.
 
     With the ball's multiplier mu the projection is the polytope's projection of ``z = c + theta (y - c)``,
     ``theta = 1 / (1 + mu)`` in (0, 1], and ``||x(theta) - c||`` grows with theta: theta = 1 when the
@@ -90,7 +93,7 @@ def project_polytope_ball(y: Array, b: Array, A: Array, G: Array, center: Array,
     ``| ||x - c|| - R | <= tol`` (or theta = 1 lands inside the ball).
     """
     N, n = y.shape
-    m = A.shape[0]
+    m, C = A.shape[0], b.shape[0]
     s = np.empty(m)
     lam = np.empty(m)
     W = np.empty(n + 1, np.int64)
@@ -106,8 +109,8 @@ def project_polytope_ball(y: Array, b: Array, A: Array, G: Array, center: Array,
     e = np.empty(n)
     v = np.empty(n)
     for i in range(N):
-        c, R = center[i], radius[i]
-        ti = _residuals(y[i], b[i], A, tol_rel, r0)
+        bi, c, R = b[i % C], center[i % C], radius[i % C]
+        ti = _residuals(y[i], bi, A, tol_rel, r0)
         x = x_out[i]
         dn = _offset(y[i], c, A, d, Ad)
         # start where the ball alone would project y: z = c + R (y - c) / ||y - c|| (theta = 1 inside it)
@@ -152,10 +155,57 @@ def project_polytope_ball(y: Array, b: Array, A: Array, G: Array, center: Array,
             q, ok = _active_set(s, lam, W, act, q, GW, L, r, w, G, ti, max_iter)
         else:
             ok = False
-        ok = ok and _in_ball(x, c, R, ti) and _feasible(x, b[i], A, ti)  # the certificate's primal half
+        ok = ok and _in_ball(x, c, R, ti) and _feasible(x, bi, A, ti)  # the certificate's primal half
         if not ok:
             x[:] = y[i]
         ok_out[i] = ok
+
+
+@njit
+def project_polytope_entries(flat: Array, entries: Array, b: Array, A: Array, G: Array, tol_rel: float,
+                             max_iter: int, out: Array, ok_out: Array) -> int:
+    """:func:`project_polytope` of B x C points read from trajectories: point ``(j, c)`` is
+    ``flat[j, entries[c]]`` (``flat`` (B, L D) float32 or float64, ``entries`` (C, n) flat indices), its
+    bounds ``b[c]`` (C, m); each certified projection is written, in ``out``'s dtype, to the same entries of
+    ``out`` (B, L D), the others left as they are. ``ok_out`` (B C,) as :func:`project_polytope`, point
+    ``j C + c``. Returns the number of points already inside."""
+    y, x = _gather(flat, entries)
+    inside = project_polytope(y, b, A, G, tol_rel, max_iter, x, ok_out)
+    _scatter(x, ok_out, entries, out)
+    return inside
+
+
+@njit
+def project_polytope_ball_entries(flat: Array, entries: Array, b: Array, A: Array, G: Array, center: Array,
+                                  radius: Array, tol_rel: float, max_iter: int, out: Array, ok_out: Array) -> None:
+    """:func:`project_polytope_ball` of the points of :func:`project_polytope_entries` (``center`` (C, n),
+    ``radius`` (C,) per component), written back the same way."""
+    y, x = _gather(flat, entries)
+    project_polytope_ball(y, b, A, G, center, radius, tol_rel, max_iter, x, ok_out)
+    _scatter(x, ok_out, entries, out)
+
+
+@njit
+def _gather(flat: Array, entries: Array) -> tuple[Array, Array]:
+    """The points ``flat[j, entries[c]]`` as float64 rows ``j C + c`` (B C, n), and an output buffer like them."""
+    B, (C, n) = flat.shape[0], entries.shape
+    y = np.empty((B * C, n))
+    for j in range(B):
+        for c in range(C):
+            for k in range(n):
+                y[j * C + c, k] = flat[j, entries[c, k]]
+    return y, np.empty_like(y)
+
+
+@njit
+def _scatter(x: Array, ok: Array, entries: Array, out: Array) -> None:
+    """Writes the certified rows of ``x`` back to their entries of ``out`` (in out's dtype)."""
+    B, (C, n) = out.shape[0], entries.shape
+    for j in range(B):
+        for c in range(C):
+            if ok[j * C + c]:
+                for k in range(n):
+                    out[j, entries[c, k]] = x[j * C + c, k]
 
 
 @njit

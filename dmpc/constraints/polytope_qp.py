@@ -159,6 +159,29 @@ class PolytopeQP(MatrixSolver[_Const]):
         self.info = PolytopeInfo(inside=0, certified=[n_ok], uncertified=ok.shape[0] - n_ok)
         return torch.from_numpy(x), torch.from_numpy(ok)
 
+    def solve_entries(self, flat: np.ndarray, out: np.ndarray, entries: np.ndarray, b: np.ndarray,
+                      center: np.ndarray | None = None, radius: np.ndarray | None = None) -> bool:
+        """The compiled CPU path straight on trajectories: the points ``flat[j, entries[c]]`` ((B, L D) float32
+        or float64, ``entries`` (C, n)) with bounds ``b[c]`` (C, m), and with ``center`` (C, n) and ``radius``
+        (C,) the ball as :meth:`solve_ball`; each certified projection is written to the same entries of
+        ``out`` in its dtype (the kernels of :mod:`~dmpc.constraints.polytope_kernel` gather, solve and
+        scatter in one call). True when every point was certified (``info`` set); False when the compiled
+        kernels are off or unavailable, or some point was not certified: the caller then solves these
+        points by :meth:`solve` / :meth:`solve_ball` and its fallback (``out`` holds partial results)."""
+        ball = center is not None
+        name = "project_polytope_ball_entries" if ball else "project_polytope_entries"
+        kernel = jit.kernel("dmpc.constraints.polytope_kernel", name) if self.settings.compiled else None
+        if kernel is None:
+            return False
+        ok = np.empty(flat.shape[0] * entries.shape[0], dtype=np.bool_)
+        tail = (self.settings.tol, self.step_budget, out, ok)
+        inside = (kernel(flat, entries, b, self.A, self.gram, center, radius, *tail) if ball
+                  else kernel(flat, entries, b, self.A, self.gram, *tail)) or 0
+        if not ok.all():
+            return False
+        self.info = PolytopeInfo(inside=inside, certified=[ok.shape[0] - inside])
+        return True
+
     @functools.cached_property
     def gram(self) -> np.ndarray:
         """(m, m) ``A A^T``, the compiled kernels' only use of the rows besides A itself."""
