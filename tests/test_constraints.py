@@ -428,7 +428,7 @@ def test_nan_plan_through_a_builtin_projection_is_a_failed_plan() -> None:
 
 
 def test_all_finite_agrees_with_isfinite_all() -> None:
-    from dmpc.constraints.base import all_finite
+    from dmpc.constraints.base import all_finite, finite_on_host
 
     g = torch.Generator().manual_seed(0)
     for trial in range(60):
@@ -437,5 +437,9 @@ def test_all_finite_agrees_with_isfinite_all() -> None:
         for _ in range(trial % 4):  # 0-3 bad entries: NaN, +inf, -inf
             i = int(torch.randint(0, x.numel(), (1,), generator=g))
             x.view(-1)[i] = (float("nan"), float("inf"), -float("inf"))[int(torch.randint(0, 3, (1,), generator=g))]
-        assert bool(all_finite(x)) == bool(torch.isfinite(x).all())
-    assert bool(all_finite(torch.zeros(0, 3))) and bool(all_finite(torch.arange(4)))
+        assert bool(all_finite(x)) == finite_on_host(x) == bool(torch.isfinite(x).all())
+    for x in (torch.zeros(0, 3), torch.arange(4), torch.full((9, 30, 20), torch.finfo(torch.float32).max)):
+        assert bool(all_finite(x)) and finite_on_host(x)  # the largest finite values are finite
+    x = torch.full((9, 30, 20), float("inf"))
+    x[0, 0, 0] = -float("inf")
+    assert not bool(all_finite(x)) and not finite_on_host(x)

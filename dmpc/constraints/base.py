@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 
 import torch
@@ -53,15 +54,25 @@ class ConstraintSet(ABC):
 
 def all_finite(x: torch.Tensor) -> torch.Tensor:
     """0-dim bool tensor: no NaN/inf in ``x`` (no host sync). Same answer as ``torch.isfinite(x).all()``,
-    from one min/max reduction (NaN propagates through both, an inf ends up in one): on this CPU 13 us
-    instead of 30 us at (16, 12, 60), 0.17 instead of 1.0 ms at (512, 12, 60), 0.8 instead of 9.6 ms at
-    (2048, 12, 60)."""
+    from one min/max reduction (NaN propagates through both, an inf ends up in one) and two comparisons
+    (False for NaN): ``torch.isfinite`` is several operators, and on 0-dim tensors each costs a kernel
+    launch; on this CPU ~6 + 2 x 8 us at (16, 12, 60), against ~55 us for ``isfinite(x).all()`` and ~40 us
+    for ``isfinite`` of the two extremes."""
     if x.numel() == 0 or not x.dtype.is_floating_point:
         return torch.ones((), dtype=torch.bool, device=x.device)
     if x.numel() < 4096:  # tiny (the (B,) rewards): fewer operators wins
         return torch.isfinite(x).all()
     lo, hi = torch.aminmax(x)
-    return torch.isfinite(lo) & torch.isfinite(hi)
+    return (lo > -math.inf) & (hi < math.inf)
+
+
+def finite_on_host(x: torch.Tensor) -> bool:
+    """:func:`all_finite` as a Python bool, for callers that wait for the answer anyway: the extremes read on
+    the host (``.item()``) instead of compared on the device (~7 us against ~25 us at (16, 12, 60))."""
+    if x.numel() == 0 or not x.dtype.is_floating_point:
+        return True
+    lo, hi = torch.aminmax(x)
+    return math.isfinite(lo.item()) and math.isfinite(hi.item())
 
 
 def require_finite(tau: torch.Tensor, name: str) -> None:
@@ -69,7 +80,7 @@ def require_finite(tau: torch.Tensor, name: str) -> None:
 
     The sampler turns it into a failed plan. One reduction when the trajectory is finite.
     """
-    if bool(all_finite(tau)):
+    if finite_on_host(tau):
         return
     bad = (~torch.isfinite(tau)).nonzero()
     b, t, c = (int(i) for i in bad[0][:3]) if bad.shape[1] >= 3 else (int(bad[0][0]), 0, 0)

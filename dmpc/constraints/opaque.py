@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from dmpc.constraints.base import all_finite
+from dmpc.constraints.base import finite_on_host
 
 if TYPE_CHECKING:
     from dmpc.constraints.base import ConstraintSet
@@ -32,7 +32,7 @@ AVAILABLE = hasattr(torch.library, "custom_op")  # torch >= 2.4; with an older t
 
 def _project(tau: torch.Tensor, key: int) -> torch.Tensor:
     """(B, L, D) -> (B, L, D): the set ``key``'s projection of tau (tau itself, copied, when not finite)."""
-    if not bool(all_finite(tau)):
+    if not finite_on_host(tau):
         return tau.clone()
     out = _SETS[key].project(tau)
     aliases = out.untyped_storage().data_ptr() == tau.untyped_storage().data_ptr()

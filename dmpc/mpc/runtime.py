@@ -80,7 +80,7 @@ import numpy as np
 import torch
 
 from dmpc.closeable import Closeable
-from dmpc.constraints.base import all_finite
+from dmpc.constraints.base import finite_on_host
 from dmpc.errors import DmpcError, PlanFailure
 from dmpc.layout import Layout
 from dmpc.mpc.plan_buffer import PlanBuffer
@@ -542,7 +542,7 @@ class MPCController(Closeable):
                 traj = result.trajectory
                 if not isinstance(traj, torch.Tensor):
                     raise DmpcError(f"the sampler's result has no trajectory tensor ({type(traj).__name__})")
-                finite = bool(all_finite(traj))  # also waits for the device to finish the plan
+                finite = finite_on_host(traj)  # also waits for the device to finish the plan
                 traj = traj.detach().to(buffer_dev)
             except BaseException as exc:  # noqa: BLE001 - handed to the control thread, which re-raises all but NaN
                 result, traj, error = None, None, exc
