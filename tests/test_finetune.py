@@ -387,3 +387,43 @@ def test_command_bins_reach_training_as_shared_cell_advantages(prior: Path, tmp_
         torch.testing.assert_close(after.returns, before.returns, atol=1e-6, rtol=0)
     with pytest.raises(DmpcError, match="command_bins"):
         _cfg(prior, tmp_path / "bad", command_bins=-1)
+
+
+def test_noisy_policy_adds_its_seeded_draws() -> None:
+    from dmpc.apps.rollout import NoisyPolicy
+
+    class Constant:
+        def reset(self, states: np.ndarray, observations: list[Any], infos: list[dict[str, Any]]) -> None:
+            self.was_reset = True
+
+        def act(self, states: np.ndarray, observations: list[Any], infos: list[dict[str, Any]]) -> np.ndarray:
+            return np.full((3, 2), 0.5)
+
+    states = np.zeros((3, 4))
+    plain = NoisyPolicy(Constant(), 0.0, seed=1)
+    assert np.array_equal(plain.act(states, [None] * 3, [{}] * 3), np.full((3, 2), 0.5))
+    noisy = NoisyPolicy(Constant(), 0.2, seed=7)
+    noisy.reset(states, [None] * 3, [{}] * 3)
+    assert noisy.policy.was_reset  # type: ignore[attr-defined]
+    rng = np.random.default_rng(7)
+    for _ in range(2):  # one (E, A) draw per tick, in order
+        assert np.array_equal(noisy.act(states, [None] * 3, [{}] * 3), 0.5 + rng.normal(0.0, 0.2, (3, 2)))
+    with pytest.raises(DmpcError, match="must be >= 0"):
+        NoisyPolicy(Constant(), -0.1, seed=0)
+
+
+def test_action_noise_reaches_the_envs_and_the_recorded_rows(prior: Path, tmp_path: Path) -> None:
+    """With ``action_noise`` the first action the env applied is the planner's plus the run's seeded draw
+    (same seeds: the same first state and plan), the rows record it, and the run repeats itself."""
+    from dmpc.robots.go2 import layout
+
+    A = layout().index("action")
+    rows = {}
+    for name, noise in (("clean", 0.0), ("noisy", 0.05), ("again", 0.05)):
+        finetune(_cfg(prior, tmp_path / name, action_noise=noise))
+        rows[name] = load_file(tmp_path / name / STATE_FILE)["buffer.rows"].double().numpy()
+    draw = np.random.default_rng(ft._iteration_seed(0, 0, 3) % (2**31)).normal(0.0, 0.05, (1, len(A)))
+    assert np.allclose(rows["noisy"][0, A] - rows["clean"][0, A], draw[0], atol=1e-6)  # float32 rows
+    assert np.array_equal(rows["noisy"][0, :A[0]], rows["clean"][0, :A[0]])  # the same first state
+    assert np.array_equal(rows["noisy"], rows["again"])
+    assert not np.allclose(rows["noisy"][1:, A], rows["clean"][1:, A])

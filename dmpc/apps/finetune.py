@@ -77,6 +77,7 @@ from dmpc.apps import distributed
 from dmpc.apps.evaluate import MPCPolicy
 from dmpc.apps.planner import build_planner
 from dmpc.apps.progress import ProgressView, sparkline
+from dmpc.apps.rollout import NoisyPolicy
 from dmpc.apps.rollout import rollout as run_envs
 from dmpc.diffusion.denoiser import DenoiserWrapper
 from dmpc.diffusion.normalizer import Normalizer
@@ -138,6 +139,9 @@ class FinetuneConfig(Settings):
     rollout_seconds: float = Field(5.0, gt=0, description="length of each iteration's rollout, s")
     randomize: bool = Field(True, description="domain randomization in the rollouts (the robot's "
                                               "randomization block, enabled)")
+    action_noise: float = Field(0.0, ge=0, description="std of Gaussian noise added to every action the envs apply "
+                                                       "in the rollouts (action units; exploration), recorded as "
+                                                       "applied; 0: the planner's actions")
     temperature: float = Field(0.1, gt=0, description="T in w = exp(R_r / T)")
     top_k: int = Field(64, ge=1, description="K: the K highest-return windows of each minibatch keep their "
                                              "weight, the others get 0 (K <= batch_size)")
@@ -472,17 +476,21 @@ class RolloutResult:
 
 
 def rollout_planner(planner: Any, task: Any, envs: list[Any], *, seconds: float, seeds: list[int], planner_seed: int,
-            on_tick: Callable[[int, int], None] | None = None) -> RolloutResult:
+            on_tick: Callable[[int, int], None] | None = None, action_noise: float = 0.0,
+            noise_seed: int = 0) -> RolloutResult:
     """The planner in lockstep MPC on ``envs`` (reset with ``seeds``) for ``seconds``; every step recorded.
 
-    A segment's rows are ``[state the controller saw, action the env applied]``.
+    A segment's rows are ``[state the controller saw, action the env applied]``; with ``action_noise`` > 0
+    the envs apply the planner's actions plus N(0, action_noise^2) per entry (:class:`NoisyPolicy`, seeded
+    by ``noise_seed``), and the rows record those.
     """
     t0 = time.perf_counter()
     steps = int(round(seconds / planner.dt))
     controller = MPCController.from_spec(planner.sampler, planner.layout, task.spec.planner, mode="lockstep",
                                          seed=int(planner_seed))
     try:
-        out = run_envs(envs, MPCPolicy(controller, planner.device), steps, seeds=[int(s) for s in seeds],
+        policy = NoisyPolicy(MPCPolicy(controller, planner.device), action_noise, noise_seed)
+        out = run_envs(envs, policy, steps, seeds=[int(s) for s in seeds],
                        on_tick=None if on_tick is None else (lambda t: on_tick(t + 1, steps)))
         stats = controller.stats()
     finally:
@@ -629,7 +637,9 @@ class _Finetune:
         view.reset(self.phase_bar, total=int(round(cfg.rollout_seconds / self.dt)), description="rollout")
         ro = rollout_planner(self.planner, self.task, self.envs, seconds=cfg.rollout_seconds, seeds=seeds,
                      planner_seed=(_iteration_seed(cfg.seed, it, 2) + 1_000_003 * self.dist.rank) % (2**31),
-                     on_tick=lambda done, total: view.update(self.phase_bar, completed=done))
+                     on_tick=lambda done, total: view.update(self.phase_bar, completed=done),
+                     action_noise=cfg.action_noise,
+                     noise_seed=(_iteration_seed(cfg.seed, it, 3) + 1_000_003 * self.dist.rank) % (2**31))
         ro = self._gather(ro)  # every rank's segments, in env order: the replay buffers agree
         if not self.normalizer_fitted:
             rows = [r for r, _ in ro.segments if len(r)]

@@ -214,3 +214,27 @@ class PerEnvPolicy:
 
     def act(self, states: np.ndarray, observations: list[Any], infos: list[dict[str, Any]]) -> np.ndarray:
         return np.stack([np.asarray(p(observations[i], infos[i])) for i, p in enumerate(self.policies)])
+
+
+class NoisyPolicy:
+    """A :class:`Policy` whose actions get i.i.d. Gaussian noise N(0, ``std``^2) per entry (exploration).
+
+    The noise comes from its own seeded generator, one (E, A) draw per tick, so a rollout is repeatable;
+    the env applies (and the rollout records as ``applied``) the noisy action, while ``policy`` keeps
+    planning from what the envs then do. ``std`` 0 returns the policy's actions unchanged.
+    """
+
+    def __init__(self, policy: Policy, std: float, seed: int) -> None:
+        if not std >= 0.0:
+            raise DmpcError(f"action noise: the standard deviation must be >= 0, got {std}")
+        self.policy, self.std = policy, float(std)
+        self.rng = np.random.default_rng(int(seed))
+
+    def reset(self, states: np.ndarray, observations: list[Any], infos: list[dict[str, Any]]) -> None:
+        self.policy.reset(states, observations, infos)
+
+    def act(self, states: np.ndarray, observations: list[Any], infos: list[dict[str, Any]]) -> np.ndarray:
+        actions = np.asarray(self.policy.act(states, observations, infos), dtype=np.float64)
+        if self.std == 0.0:
+            return actions
+        return actions + self.rng.normal(0.0, self.std, size=actions.shape)
