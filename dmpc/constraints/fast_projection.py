@@ -40,6 +40,8 @@ from dmpc.constraints.chain import ChainEngine
 from dmpc.constraints.polytope_qp import PolytopeQP
 from dmpc.errors import DmpcError
 
+CPU = torch.device("cpu")
+
 if TYPE_CHECKING:
     import scipy.sparse as sp
 
@@ -211,11 +213,8 @@ class _PolytopeGroup(_AdmmGroup):
         return self.qp.solve_entries(flat.numpy(), out.numpy(), *self._kernel_arrays())
 
     def _kernel_arrays(self) -> tuple[np.ndarray, ...]:
-        """(entries, bounds) as the kernels take them: C-contiguous int64 and float64 (cached)."""
-        if not hasattr(self, "_arrays"):
-            self._arrays = (np.ascontiguousarray(self.entries, dtype=np.int64),
-                            np.ascontiguousarray(self.bound, dtype=np.float64))
-        return self._arrays
+        """(entries, bounds) as the kernels take them: int64 and float64, views of the cached CPU tensors."""
+        return self.tensor("entries", CPU).numpy(), self.tensor("bound", CPU).numpy()
 
 
 @dataclass
@@ -232,13 +231,9 @@ class _PolytopeBallGroup(_PolytopeGroup):
                                         for k in ("bound", "ball_center", "ball_radius")))
 
     def _kernel_arrays(self) -> tuple[np.ndarray, ...]:
-        """(entries, bounds, ball centers, radii (C,)) as the kernels take them (cached)."""
-        if not hasattr(self, "_arrays"):
-            self._arrays = (np.ascontiguousarray(self.entries, dtype=np.int64),
-                            np.ascontiguousarray(self.bound, dtype=np.float64),
-                            np.ascontiguousarray(self.ball_center, dtype=np.float64),
-                            np.ascontiguousarray(self.ball_radius, dtype=np.float64).reshape(-1))
-        return self._arrays
+        """(entries, bounds, ball centers, radii (C,)) as the kernels take them."""
+        return (*super()._kernel_arrays(), self.tensor("ball_center", CPU).numpy(),
+                self.tensor("ball_radius", CPU).numpy().reshape(-1))
 
 
 def _polytope_ball(local: np.ndarray, eq: np.ndarray, balls: Sequence[BallRows], lo: np.ndarray, hi: np.ndarray,
