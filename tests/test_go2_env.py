@@ -406,6 +406,20 @@ def test_gymnasium_registration() -> None:
     env.close()
 
 
+def test_the_gym_id_is_registered_when_gymnasium_is_imported_after_the_robot() -> None:
+    """In a fresh interpreter: the Go2 package first, gymnasium second (it once registered only the other way)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys\nimport dmpc.robots.go2\nassert 'gymnasium' in sys.modules\n"
+            "import gymnasium\nprint('dmpc/Go2-v0' in gymnasium.registry, 'mujoco' in sys.modules)\n")
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "False"]  # registered, and no MuJoCo imported for it
+
+
 def test_a_planner_in_the_loop_sees_the_delayed_state() -> None:
     """Under latency the closed loop hands a policy ``info["observed_state"]``, and records both views."""
     from dmpc.apps.rollout import rollout

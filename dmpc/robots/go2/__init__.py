@@ -1,16 +1,16 @@
 """Go2-class quadruped: MJCF model, constants, env, randomization, scripted demonstrator, and its entry.
 
 Everything dmpc knows about the Go2 lives in this folder; :data:`ROBOT` below is its one registry
-entry. The gymnasium id ``dmpc/Go2-v0`` is registered when :mod:`dmpc.robots.go2.env` is imported
-(``gymnasium.make("dmpc.robots.go2.env:dmpc/Go2-v0", terrain="rough")``), and by importing this
-package once gymnasium is loaded. ``Go2Env``, ``Go2VecEnv``, ``Go2Config``, ``Demonstrator`` and
-``layout`` are importable from here (loaded on first access, so listing robots imports no MuJoCo).
+entry. Importing it registers the gymnasium id ``dmpc/Go2-v0`` (``import dmpc.robots.go2;
+gymnasium.make("dmpc/Go2-v0", terrain="rough")``, or in one call
+``gymnasium.make("dmpc.robots.go2.env:dmpc/Go2-v0")``), whether gymnasium was imported before or
+after. ``Go2Env``, ``Go2VecEnv``, ``Go2Config``, ``Demonstrator`` and ``layout`` are importable from
+here (loaded on first access, so listing robots imports no MuJoCo).
 """
 
 from __future__ import annotations
 
 import importlib
-import sys
 from typing import Any
 
 from dmpc.assets import ASSETS
@@ -49,8 +49,9 @@ def register_gym_id() -> None:
         gymnasium.register(id=GYM_ID, entry_point="dmpc.robots.go2.env:Go2Env")
 
 
-if "gymnasium" in sys.modules:
-    register_gym_id()
+# Unconditionally: registering only when gymnasium was already imported left the id missing for
+# `import dmpc.robots.go2; import gymnasium` (gymnasium costs ~90 ms on top of numpy; no MuJoCo).
+register_gym_id()
 
 # name -> "module:attribute"; the env, config and layout as the registry entry names them
 _LAZY = {
