@@ -21,6 +21,7 @@ tick well above the others.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -30,6 +31,7 @@ import numpy as np
 
 from dmpc import robots
 from dmpc.apps.evaluate import prepare_planner, run_episodes
+from dmpc.errors import DmpcError
 from dmpc.robots.go2.demonstrator import Demonstrator
 from dmpc.task import load_task, resolve_layout
 
@@ -127,16 +129,20 @@ def main() -> None:
     length = task.spec.planner.horizon + 1
     lambda_tv = float(task.config.get("rewards", {}).get("balance", {}).get("params", {}).get("lambda_tv", 1.0))
     steps = int(round(args.seconds / dt))
+    if steps < SETTLE_TICKS + length:
+        raise DmpcError(f"--seconds: {args.seconds:g} s leaves no window of {length} steps after the first second")
+    planners = dict(PLANNERS)
+    for spec in args.planner:
+        name, _, ov = spec.partition("=")
+        planners[name] = ["planner.guidance=true", *[o for o in ov.split(";") if o]]
+    for ov in planners.values():  # every row's overrides checked before the first row runs
+        load_task(args.task, [*C1, *ov])
     lines = ["| source | episodes | falls | balance penalty | TV share | cycle spread |", "|---|---|---|---|---|---|"]
     t0 = time.perf_counter()
     for noise in [float(v) for v in args.noise.split(",") if v.strip()]:
         traces, falls = demonstrator_gravity(task, noise, args.episodes, steps, args.seed)
         lines.append(row(f"demonstrator, action noise {noise:g}", traces, cols, length, lambda_tv, falls, None))
         print(lines[-1], flush=True)
-    planners = dict(PLANNERS)
-    for spec in args.planner:
-        name, _, ov = spec.partition("=")
-        planners[name] = ["planner.guidance=true", *[o for o in ov.split(";") if o]]
     for name, ov in planners.items():
         traces, falls, period = planner_gravity(args.task, ov, args.episodes, args.seconds, args.seed)
         lines.append(row(name, traces, cols, length, lambda_tv, falls, period))
@@ -147,4 +153,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except DmpcError as exc:  # a bad task file or override: one line, as the CLI does
+        print(f"bench_rocking: error: {exc}", file=sys.stderr)
+        sys.exit(2)
