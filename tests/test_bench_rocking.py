@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-from typing import Any
-
 import numpy as np
 import torch
+from conftest import load_benchmark
 
 import dmpc.rewards  # noqa: F401  (registers the built-ins)
 from dmpc import registry
@@ -16,17 +13,8 @@ from dmpc.registry import BuildContext
 from dmpc.robots.go2 import layout as go2_layout
 
 
-def load_bench(repo: object) -> Any:
-    path = Path(str(repo)) / "benchmarks" / "bench_rocking.py"
-    spec = importlib.util.spec_from_file_location("bench_rocking", path)
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
-
-
-def test_window_penalty_is_minus_the_balance_term_after_settling(repo: object) -> None:
-    bench = load_bench(repo)
+def test_window_penalty_is_minus_the_balance_term_after_settling() -> None:
+    bench = load_benchmark("bench_rocking")
     layout, length, lambda_tv = go2_layout(), 12, 0.5
     rng = np.random.default_rng(0)
     T = bench.SETTLE_TICKS + 3 * length + 5  # three whole windows after settling, and a partial one left out

@@ -2,26 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
-from typing import Any
 
 import pytest
+from conftest import load_benchmark
 
 
-def load_bench(repo: object) -> Any:
-    path = Path(str(repo)) / "benchmarks" / "bench_table1.py"
-    spec = importlib.util.spec_from_file_location("bench_table1", path)
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
-
-
-def test_a_cell_is_reused_only_with_the_same_overrides(repo: object, tmp_path: Path,
-                                                       monkeypatch: pytest.MonkeyPatch) -> None:
-    bench = load_bench(repo)
+def test_a_cell_is_reused_only_with_the_same_overrides(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    bench = load_benchmark("bench_table1")
     runs: list[list[str]] = []
 
     def fake_run_one(task: object, out: Path, overrides: list[str]) -> None:
