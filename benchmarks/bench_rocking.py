@@ -4,8 +4,8 @@
     python benchmarks/bench_rocking.py --episodes 32 --planner 'jv 0.1=+rewards.jv={term:joint_vel_l2,weight:0.1}'
 
 Every row drives the same env (the task's: 0.5 m/s forward and its lateral pushes) and scores what the
-robot executed the same way: the balance term's formula (``-(1/L) sum_t (1 - g_t . d) - lambda_tv
-sum_t ||g_t - g_{t-1}||_1``, lambda_tv from the task's ``rewards.balance.params``) on windows of H + 1
+robot executed the same way: the task's balance term itself (``-(1/L) sum_t (1 - g_t . d) - lambda_tv
+sum_t ||g_t - g_{t-1}||_1``, bound with its ``rewards.balance.params``) on windows of H + 1
 executed steps after the first second (the start pose is the env's), reported as a penalty (minus the
 mean; smaller is better) with the share of its TV part (the rocking).
 
@@ -28,10 +28,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from dmpc import robots
+import dmpc.rewards  # noqa: F401  (registers the built-in terms)
+from dmpc import registry, robots
 from dmpc.apps.evaluate import prepare_planner, run_episodes
 from dmpc.errors import DmpcError
+from dmpc.layout import Trajectory
+from dmpc.registry import BuildContext
 from dmpc.robots.go2.demonstrator import Demonstrator
 from dmpc.task import load_task, resolve_layout
 
@@ -41,17 +45,23 @@ PLANNERS = {"planner, no guidance (C1 R✗)": ["planner.guidance=false"],
             "planner, guided (C1 R✓)": ["planner.guidance=true"]}
 
 
-def window_penalty(gravity: np.ndarray, length: int, lambda_tv: float) -> tuple[list[float], list[float]]:
-    """(T, 3) body-frame gravity of one episode -> per-window balance penalty and its TV part (after settling)."""
-    g = gravity / np.linalg.norm(gravity, axis=1, keepdims=True)
-    total, tv = [], []
-    for s in range(SETTLE_TICKS, len(g) - length + 1, length):
-        w = g[s:s + length]
-        align = float(np.mean(1.0 + w[:, 2]))  # 1 - g . d with d = (0, 0, -1)
-        rock = lambda_tv * float(np.abs(np.diff(w, axis=0)).sum())
-        total.append(align + rock)
-        tv.append(rock)
-    return total, tv
+def window_scores(traces: list[np.ndarray], layout: Any, length: int, dt: float,
+                  params: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Minus the task's balance term, and minus its TV part, on every window of ``length`` executed steps.
+
+    ``traces`` are (T, S) state rows of episodes; windows start after the first second, every ``length``
+    steps (a partial last one is left out). The terms are the registered ``balance`` and ``gravity_tv_l1``
+    bound with the task's ``rewards.balance.params``, so the score is the term's own, whatever its params.
+    """
+    windows = [tr[s:s + length] for tr in traces for s in range(SETTLE_TICKS, len(tr) - length + 1, length)]
+    data = torch.zeros(len(windows), length, layout.dim, dtype=torch.float64)
+    data[..., :layout.state_dim] = torch.from_numpy(np.stack(windows))
+    ctx = BuildContext(layout=layout, length=length, dt=dt)
+    balance = registry.get("reward", "balance").bind(ctx, params, where="rewards.balance")
+    tv_params = {k: v for k, v in params.items() if k != "direction"}
+    tv = registry.get("reward", "gravity_tv_l1").bind(ctx, tv_params, where="rewards.balance")
+    traj = Trajectory(data, layout, dt)
+    return -balance(traj).numpy(), -tv(traj).numpy()
 
 
 def demonstrator_gravity(task: Any, noise: float, episodes: int, steps: int, seed: int) -> tuple[list[np.ndarray], int]:
@@ -95,15 +105,12 @@ def planner_gravity(task_file: str, overrides: list[str], episodes: int, seconds
     return [np.stack(v) for _, v in sorted(states.items())], summary.falls, period
 
 
-def row(name: str, traces: list[np.ndarray], cols: list[int], length: int, lambda_tv: float, falls: int,
-        period: int | None) -> str:
-    total, tv = [], []
-    for tr in traces:
-        a, b = window_penalty(tr[:, cols], length, lambda_tv)
-        total += a
-        tv += b
+def row(name: str, traces: list[np.ndarray], layout: Any, length: int, dt: float, params: dict[str, Any],
+        falls: int, period: int | None) -> str:
+    total, tv = window_scores(traces, layout, length, dt, params)
     spread = "-"
     if period:
+        cols = layout.index("gravity")
         per_tick = [np.abs(np.diff(tr[:, cols] / np.linalg.norm(tr[:, cols], axis=1, keepdims=True), axis=0)).sum(1)
                     for tr in traces]
         by_phase = [np.mean([d[t] for d in per_tick for t in range(SETTLE_TICKS, len(d)) if (t + 1) % period == p])
@@ -125,9 +132,8 @@ def main() -> None:
     args = p.parse_args()
     task = load_task(args.task, [f"run.seconds={args.seconds}"])
     layout, dt = resolve_layout(task.spec)
-    cols = layout.index("gravity")
     length = task.spec.planner.horizon + 1
-    lambda_tv = float(task.config.get("rewards", {}).get("balance", {}).get("params", {}).get("lambda_tv", 1.0))
+    params = dict((task.config.get("rewards", {}).get("balance") or {}).get("params") or {})
     steps = int(round(args.seconds / dt))
     if steps < SETTLE_TICKS + length:
         raise DmpcError(f"--seconds: {args.seconds:g} s leaves no window of {length} steps after the first second")
@@ -141,14 +147,14 @@ def main() -> None:
     t0 = time.perf_counter()
     for noise in [float(v) for v in args.noise.split(",") if v.strip()]:
         traces, falls = demonstrator_gravity(task, noise, args.episodes, steps, args.seed)
-        lines.append(row(f"demonstrator, action noise {noise:g}", traces, cols, length, lambda_tv, falls, None))
+        lines.append(row(f"demonstrator, action noise {noise:g}", traces, layout, length, dt, params, falls, None))
         print(lines[-1], flush=True)
     for name, ov in planners.items():
         traces, falls, period = planner_gravity(args.task, ov, args.episodes, args.seconds, args.seed)
-        lines.append(row(name, traces, cols, length, lambda_tv, falls, period))
+        lines.append(row(name, traces, layout, length, dt, params, falls, period))
         print(lines[-1], flush=True)
     print(f"\n{args.task}, {args.episodes} episodes x {args.seconds:g} s per row, windows of {length} executed steps "
-          f"after the first second, lambda_tv {lambda_tv:g}; {time.perf_counter() - t0:.0f} s\n")
+          f"after the first second, balance params {params}; {time.perf_counter() - t0:.0f} s\n")
     print("\n".join(lines))
 
 
