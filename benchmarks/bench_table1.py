@@ -68,16 +68,20 @@ def columns(policy: str | None) -> list[tuple[str, list[str]]]:
 
 def run_cell(task_file: str, overrides: list[str], out: Path) -> dict[str, Any]:
     """The cell's summary: run now, or reused from ``out`` when a finished run there had these overrides
-    (an interrupted table resumes; a cell of another size, seed or weight in the same folder is re-run)."""
-    summary = out / "summary.json"
+    and the same resolved task (an interrupted table resumes; a cell of another size, seed or weight in
+    the same folder, or one run before its task file was edited, is re-run)."""
+    task = load_task(task_file, overrides)
+    summary, stored = out / "summary.json", out / "task.json"
     if summary.is_file():
         done = json.loads(summary.read_text())
-        if done.get("overrides") == overrides:
+        same_task = stored.is_file() and json.loads(stored.read_text()) == json.loads(json.dumps(task.config))
+        if done.get("overrides") == overrides and same_task:
             return done
-        print(f"{out}: holds a run with other overrides ({' '.join(done.get('overrides') or [])}); running again",
-              flush=True)
+        why = "another task config" if done.get("overrides") == overrides else \
+            f"other overrides ({' '.join(done.get('overrides') or [])})"
+        print(f"{out}: holds a run with {why}; running again", flush=True)
         shutil.rmtree(out)
-    run_one(load_task(task_file, overrides), out, overrides)
+    run_one(task, out, overrides)
     return json.loads(summary.read_text())
 
 

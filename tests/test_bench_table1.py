@@ -1,29 +1,41 @@
-"""bench_table1 resumes an interrupted table from its folder, but never reuses a cell run with other overrides."""
+"""bench_table1 resumes an interrupted table from its folder, but never reuses a cell run with other
+overrides or another resolved task."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from conftest import load_benchmark
 
 
-def test_a_cell_is_reused_only_with_the_same_overrides(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_cell_is_reused_only_with_the_same_overrides_and_task(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
     bench = load_benchmark("bench_table1")
     runs: list[list[str]] = []
+    task_file_weight = {"energy": 1.0}  # what the task file on disk says; edited below
 
-    def fake_run_one(task: object, out: Path, overrides: list[str]) -> None:
+    def fake_load_task(task_file: str, overrides: list[str]) -> SimpleNamespace:
+        return SimpleNamespace(config={"rewards": {"energy": {"weight": task_file_weight["energy"]}},
+                                       "overrides": list(overrides)})
+
+    def fake_run_one(task: SimpleNamespace, out: Path, overrides: list[str]) -> None:
         runs.append(list(overrides))
         out.mkdir(parents=True, exist_ok=True)
+        (out / "task.json").write_text(json.dumps(task.config))
         (out / "summary.json").write_text(json.dumps({"overrides": list(overrides), "run": len(runs)}))
 
     monkeypatch.setattr(bench, "run_one", fake_run_one)
-    monkeypatch.setattr(bench, "load_task", lambda task_file, overrides: object())
+    monkeypatch.setattr(bench, "load_task", fake_load_task)
     cell = tmp_path / "Energy" / "C1_Roff_Coff"
     small = ["run.num_envs=16", "seed=0"]
     assert bench.run_cell("tasks/energy.yaml", small, cell)["run"] == 1
     assert bench.run_cell("tasks/energy.yaml", small, cell)["run"] == 1  # resumed: not run again
     full = ["run.num_envs=64", "seed=0"]
     assert bench.run_cell("tasks/energy.yaml", full, cell) == {"overrides": full, "run": 2}  # another size: re-run
-    assert runs == [small, full]
+    task_file_weight["energy"] = 0.5  # the task file edited, the same overrides
+    assert bench.run_cell("tasks/energy.yaml", full, cell)["run"] == 3
+    assert bench.run_cell("tasks/energy.yaml", full, cell)["run"] == 3
+    assert runs == [small, full, full]
