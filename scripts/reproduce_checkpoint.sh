@@ -17,6 +17,9 @@
 #   bash scripts/reproduce_checkpoint.sh dr_obs  # dmpc/assets/go2_walk_dr_obs: the same episodes as dr, each row
 #                                                #   recording the latency-delayed state the planner sees
 #                                                #   (--states observed); the same training recipe
+#   bash scripts/reproduce_checkpoint.sh 2880    # dmpc/assets/go2_walk_2880: default's recipe on 12x the
+#                                                #   demonstrations (2,880 episodes, the first 240 are default's),
+#                                                #   36,000 steps (~28 min collection, ~33 min training on 2 cores)
 # The shipped go2_walk, go2_walk_small and go2_walk_policy come out bit-identical at commit 9741904
 # (before the privileged demonstrator and the paper's friction semantics); later commits collect the
 # new demonstrator's data, on which `default` trains a prior that walks with other numbers (walk E_v
@@ -41,7 +44,8 @@ case "$VARIANT" in
   policy) NAME=go2_walk_policy; STEPS=${STEPS:-8000} ;;
   dr) NAME=go2_walk_dr; WIDTH=128; STEPS=${STEPS:-12000}; VAL_EVERY=3000 ;;
   dr_obs) NAME=go2_walk_dr_obs; WIDTH=128; STEPS=${STEPS:-12000}; VAL_EVERY=3000 ;;
-  *) echo "usage: $0 [default|small|finetuned|policy|dr|dr_obs]" >&2; exit 2 ;;
+  2880) NAME=go2_walk_2880; WIDTH=128; STEPS=${STEPS:-36000}; VAL_EVERY=9000 ;;
+  *) echo "usage: $0 [default|small|finetuned|policy|dr|dr_obs|2880]" >&2; exit 2 ;;
 esac
 if [ "$VARIANT" = finetuned ]; then
   # randomized demonstrations for the replay mix, then reward-weighted finetuning of go2_walk
@@ -76,6 +80,9 @@ elif [ "$VARIANT" = dr_obs ]; then
   DATA=data/go2_dr_obs.h5
   dmpc collect --out "$DATA" --episodes 1000 --seconds 20 --workers 2 --seed 11 --randomize 0.5 --privileged 0 \
     --states observed --resume
+elif [ "$VARIANT" = 2880 ]; then
+  DATA=data/go2_2880.h5   # episode i depends on (seed, i) alone: the first 240 are data/go2.h5's
+  dmpc collect --out "$DATA" --episodes 2880 --seconds 20 --workers 2 --seed 0 --resume
 else
   dmpc collect --out "$DATA" --episodes 240 --seconds 20 --workers 2 --seed 0 --resume
 fi

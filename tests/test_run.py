@@ -114,11 +114,12 @@ def test_shipped_checkpoint_runs_the_walk_task(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("name", "max_params"), [("go2_walk_small", 200_000), ("go2_walk_finetuned", 500_000),
-                                                 ("go2_walk_dr", 500_000), ("go2_walk_dr_obs", 500_000)])
+                                                 ("go2_walk_dr", 500_000), ("go2_walk_dr_obs", 500_000),
+                                                 ("go2_walk_2880", 500_000)])
 def test_a_shipped_checkpoint_is_found_by_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str,
                                                max_params: int) -> None:
-    """A shipped prior's name (go2_walk_small, go2_walk_finetuned, go2_walk_dr, go2_walk_dr_obs) resolves to
-    dmpc/assets/."""
+    """A shipped prior's name (go2_walk_small, go2_walk_finetuned, go2_walk_dr, go2_walk_dr_obs, go2_walk_2880)
+    resolves to dmpc/assets/."""
     from dmpc.apps.planner import ASSETS, checkpoint_path, load_task_checkpoint
     from dmpc.task import load_task
 
