@@ -7,7 +7,9 @@ Each cell runs `dmpc run`'s machinery (lockstep clock, batched envs, fixed seeds
 shipped task and reports the objective's penalty as the robot EXECUTED it: minus the mean of the
 objective's reward term over windows of executed steps (summary ``reward_terms_executed``). As in the
 paper, each row is scaled on its own: a cell's number is its penalty divided by the largest penalty
-in the row (raw penalties are in the second table). Columns:
+in the row (raw penalties are in the second table). Beside the paper's six rows, "Balancing (calm)" is
+the balancing objective planned by tasks/balance_calm.yaml (a joint-velocity term beside the balance
+term) and scored by the same balance term. Columns:
 
   DP             the Diffusion Policy baseline (--policy; skipped without one): actions only, so no
                  reward guidance and no state constraints
@@ -44,6 +46,7 @@ ROWS: list[tuple[str, str, list[str], str]] = [
     ("Joint Pos (N)", "tasks/joint_position_neg.yaml", [], "rear_calf"),
     ("Joint Pos (P)", "tasks/joint_position_pos.yaml", [], "rear_calf"),
     ("Balancing", "tasks/balance.yaml", [], "balance"),
+    ("Balancing (calm)", "tasks/balance_calm.yaml", [], "balance"),  # + joint velocity: less rocking
     ("Energy", "tasks/energy.yaml", [], "energy"),
 ]
 
@@ -141,7 +144,7 @@ def main() -> None:
             yaw = data["tracking_yaw_exp"] / ref["tracking_yaw_exp"]
             upright = f" ({data['stability']:.0%} up)" if data["stability"] < 1 else ""
             kept[row][col] = f"{lin:.0%} / {yaw:.0%}{upright}"
-            print(f"{row:14s} {col:22s} penalty {raw[row][col]!s:>22s}  tracking kept {kept[row][col]:>18s}  "
+            print(f"{row:16s} {col:22s} penalty {raw[row][col]!s:>22s}  tracking kept {kept[row][col]:>18s}  "
                   f"{time.perf_counter() - t:6.0f} s", flush=True)
     names = [c for c, _ in cols]
     scaled, unscaled, tracking = [], [], []
