@@ -2,6 +2,7 @@
 
     python benchmarks/bench_pendulum.py --trials 50          # 60 and 90 deg, 50 trials each per column
     python benchmarks/bench_pendulum.py --trials 10 --angles 60 --columns plan,no-plan
+    python benchmarks/bench_pendulum.py --override checkpoint=go2_walk_2880   # another prior, every column
 
 A 3.8 kg bob on a 1.2 m pendulum (a real MuJoCo body, ``env.impact``) is released so that it strikes
 the trunk at its lowest point at ``--strike`` s while the robot walks the balance task (0.5 m/s
@@ -17,11 +18,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
 
 from dmpc.apps.evaluate import run_one
+from dmpc.errors import DmpcError
 from dmpc.task import load_task
 
 COLUMNS = {"plan": [], "plan-paper": ["planner.guidance_mode=paper"], "no-plan": ["planner=baseline"]}
@@ -60,6 +63,8 @@ def main() -> None:
     p.add_argument("--after", type=float, default=3.0, help="seconds simulated after the strike")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/bench/pendulum")
+    p.add_argument("--override", nargs="*", default=[], help="extra task overrides for every cell (key=value), "
+                   "e.g. checkpoint=go2_walk_2880")
     args = p.parse_args()
     cols = [c.strip() for c in args.columns.split(",")]
     bad = [c for c in cols if c not in COLUMNS]
@@ -67,15 +72,18 @@ def main() -> None:
         p.error(f"--columns: unknown column '{bad[0]}'; choices: {', '.join(COLUMNS)}")
     angles = [float(a) for a in args.angles.split(",")]
     half = max(1, args.trials // 2)
+    for col in cols:  # a bad override is reported before the first cell runs
+        load_task(TASK, [*COLUMNS[col], *args.override])
     results: dict[tuple[float, str], list[tuple[bool, bool]]] = {}
     t0 = time.perf_counter()
     for angle in angles:
         for col in cols:
             res: list[tuple[bool, bool]] = []
             for k, side in enumerate(("left", "right")):
-                ov = [*COLUMNS[col], "env.push.times_s=[]", f"env.impact.angle_deg={angle}", f"env.impact.side={side}",
-                      f"env.impact.time_s={args.strike}", f"run.seconds={args.strike + args.after}",
-                      f"run.episodes={half}", f"run.num_envs={half}", "run.live=false", f"seed={args.seed + k}"]
+                ov = [*COLUMNS[col], *args.override, "env.push.times_s=[]", f"env.impact.angle_deg={angle}",
+                      f"env.impact.side={side}", f"env.impact.time_s={args.strike}",
+                      f"run.seconds={args.strike + args.after}", f"run.episodes={half}", f"run.num_envs={half}",
+                      "run.live=false", f"seed={args.seed + k}"]
                 out = Path(args.out) / f"{angle:g}deg_{col}_{side}"
                 t = time.perf_counter()
                 run_one(load_task(TASK, ov), out, ov)
@@ -100,4 +108,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except DmpcError as exc:  # a bad override: one line, as the CLI does
+        print(f"bench_pendulum: error: {exc}", file=sys.stderr)
+        sys.exit(2)
