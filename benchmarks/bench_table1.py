@@ -32,11 +32,13 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from dmpc.apps.evaluate import run_one
+from dmpc.errors import DmpcError
 from dmpc.task import load_task
 
 # (row, task, overrides that isolate the objective, the objective's reward key)
@@ -179,4 +181,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except DmpcError as exc:  # a bad task file or override: one line, as the CLI does (finished cells stay on disk)
+        print(f"bench_table1: error: {exc}", file=sys.stderr)
+        sys.exit(2)

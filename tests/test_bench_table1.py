@@ -39,3 +39,16 @@ def test_a_cell_is_reused_only_with_the_same_overrides_and_task(tmp_path: Path,
     assert bench.run_cell("tasks/energy.yaml", full, cell)["run"] == 3
     assert bench.run_cell("tasks/energy.yaml", full, cell)["run"] == 3
     assert runs == [small, full, full]
+
+
+def test_a_bad_override_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parent.parent
+    res = subprocess.run([sys.executable, str(repo / "benchmarks/bench_table1.py"), "--envs", "2", "--steps", "10",
+                          "--only", "Energy", "--out", str(tmp_path / "t1"), "--override", "rewards.nope.weight=1"],
+                         cwd=repo, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == ["bench_table1: error: energy.yaml: rewards.nope.term: Field required"]
+    assert not (tmp_path / "t1").exists()
